@@ -1,0 +1,79 @@
+"""The decoder interface every registered decoder implements.
+
+A decoder maps a latent sequence z (B, T, L) — the state s_t concatenated with the
+history H_{t-1}, the conditioning of every reconstruction term of the ELBO — to
+camera RGB clips and BEV semantics. Two kinds exist:
+
+* joint decoders (``joint = True``, e.g. StyleGAN) are trained inside the ELBO
+  with the world model: ``loss`` is differentiable w.r.t. z;
+* post-hoc decoders (``joint = False``, e.g. latent diffusion) train afterwards on
+  the frozen world model's latent sequences.
+
+Value ranges: ``DecodedFrames.rgb`` is in [0, 1] after ``decode`` (raw, unclamped
+inside ``forward``); ``bev_logits`` are unnormalised class scores.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class DecoderSpec:
+    """What a decoder must produce; derived from the dataset's sensor config and the model."""
+
+    latent_dim: int  # L = state_dim + history_dim
+    num_cameras: int
+    image_height: int
+    image_width: int
+    bev_size: int
+    bev_classes: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class DecodedFrames:
+    rgb: torch.Tensor  # (B, T, NCAM, 3, H, W)
+    bev_logits: torch.Tensor  # (B, T, C, Hb, Wb)
+
+    @property
+    def bev(self) -> torch.Tensor:
+        """Class labels (B, T, Hb, Wb), int64."""
+        return self.bev_logits.argmax(dim=2)
+
+
+class Decoder(nn.Module):
+    """Base class. Subclasses set ``name`` and ``joint`` and implement ``forward`` and ``loss``."""
+
+    name: ClassVar[str] = ""
+    joint: ClassVar[bool] = True
+
+    def __init__(self, spec: DecoderSpec, config: Any) -> None:
+        super().__init__()
+        self.spec = spec
+        self.config = config
+
+    def forward(self, z: torch.Tensor) -> DecodedFrames:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def loss(
+        self, z: torch.Tensor, rgb: torch.Tensor, bev: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:  # pragma: no cover - interface
+        """Reconstruction loss against targets rgb (B, T, NCAM, 3, H, W) in [0, 1] and
+        bev (B, T, Hb, Wb) int64: returns (total, {term: value})."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def decode(self, z: torch.Tensor, **options: Any) -> DecodedFrames:
+        """Inference: frames for a latent sequence, rgb clamped to [0, 1]."""
+        out = self.forward(z)
+        return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
+
+    def config_dict(self) -> dict:
+        return asdict(self.config)

@@ -1,0 +1,27 @@
+"""Configuration of the StyleGAN-like decoder (cheap to import: no torch)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class StyleGANConfig:
+    style_dim: int = 128  # width of the style vector w
+    mapping_layers: int = 2  # MLP z → w (StyleGAN uses 8)
+    base_channels: int = 128  # channels at the learned constant; halved every 2 upsamplings
+    min_channels: int = 32
+    loss_scales: int = 3  # finest scales supervised by the ELBO
+    scale_decay: float = 0.5  # weight of each coarser scale relative to the next finer one
+    rgb_weight: float = 1.0
+    bev_weight: float = 1.0
+    # off-road, road, lane marking, vehicle, ego: thin and small classes count more
+    bev_class_weights: tuple[float, ...] | None = (1.0, 1.0, 2.0, 3.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if self.mapping_layers < 1:
+            raise ValueError(f"stylegan.mapping_layers must be >= 1, got {self.mapping_layers}")
+        if self.loss_scales < 1:
+            raise ValueError(f"stylegan.loss_scales must be >= 1, got {self.loss_scales}")
+        if self.bev_class_weights is not None:
+            object.__setattr__(self, "bev_class_weights", tuple(float(w) for w in self.bev_class_weights))

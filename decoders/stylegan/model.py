@@ -1,0 +1,153 @@
+"""StyleGAN-like decoder (after StyleGAN2, Karras et al. 2020, as MILE uses it): a learned
+constant grows into an image through style-modulated convolutions, with an output
+head at every scale so the ELBO supervises coarse and fine detail alike.
+
+z (B, T, L) → mapping MLP → style w → two synthesis branches (camera RGB, BEV
+logits), each: learned constant (C, h0, w0) → [×2 upsample, 2 modulated 3×3 convs]×k
+→ 1×1 heads at every scale. Frames decode independently; the history inside z
+carries the time context.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from wmgen.decoders.base import DecodedFrames, Decoder, DecoderSpec
+from wmgen.decoders.stylegan.config import StyleGANConfig
+
+
+def upsample_plan(height: int, width: int, min_base: int = 4) -> tuple[int, int, int]:
+    """(k, h0, w0): the most ×2 upsamplings k with an integer base grid no smaller than min_base."""
+    k = 0
+    while height % 2 ** (k + 1) == 0 and width % 2 ** (k + 1) == 0 and min(height, width) // 2 ** (k + 1) >= min_base:
+        k += 1
+    return k, height // 2**k, width // 2**k
+
+
+class ModulatedConv2d(nn.Module):
+    """Convolution whose input channels are scaled per sample by the style (with demodulation)."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, style_dim: int, demodulate: bool = True) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(cout, cin, kernel, kernel))
+        self.bias = nn.Parameter(torch.zeros(cout))
+        self.affine = nn.Linear(style_dim, cin)
+        nn.init.ones_(self.affine.bias)  # start as an unmodulated convolution
+        self.scale = 1.0 / math.sqrt(cin * kernel * kernel)
+        self.demodulate = demodulate
+        self.padding = kernel // 2
+
+    def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        b, cin, h, wd = x.shape
+        style = self.affine(w)  # (B, Cin)
+        weight = self.scale * self.weight[None] * style[:, None, :, None, None]  # (B, Cout, Cin, k, k)
+        if self.demodulate:
+            weight = weight * torch.rsqrt(weight.pow(2).sum(dim=(2, 3, 4), keepdim=True) + 1e-8)
+        cout = weight.shape[1]
+        # one grouped convolution applies every sample's own kernel
+        y = F.conv2d(x.reshape(1, b * cin, h, wd), weight.reshape(b * cout, cin, *weight.shape[-2:]),
+                     padding=self.padding, groups=b)  # (1, B·Cout, H, W)
+        return y.reshape(b, cout, h, wd) + self.bias[None, :, None, None]
+
+
+class StyleBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, style_dim: int, upsample: bool) -> None:
+        super().__init__()
+        self.upsample = upsample
+        self.conv1 = ModulatedConv2d(cin, cout, 3, style_dim)
+        self.conv2 = ModulatedConv2d(cout, cout, 3, style_dim)
+
+    def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        if self.upsample:
+            x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        x = F.leaky_relu(self.conv1(x, w), 0.2)
+        return F.leaky_relu(self.conv2(x, w), 0.2)
+
+
+class SynthesisBranch(nn.Module):
+    """Learned constant → image of (out_channels, height, width), with a head at every scale."""
+
+    def __init__(self, height: int, width: int, out_channels: int, style_dim: int, cfg: StyleGANConfig) -> None:
+        super().__init__()
+        k, h0, w0 = upsample_plan(height, width)
+        chans = [max(cfg.min_channels, cfg.base_channels // 2 ** (i // 2)) for i in range(k + 1)]
+        self.const = nn.Parameter(torch.randn(1, chans[0], h0, w0))
+        self.blocks = nn.ModuleList(
+            StyleBlock(chans[max(i - 1, 0)], chans[i], style_dim, upsample=i > 0) for i in range(k + 1)
+        )
+        self.heads = nn.ModuleList(ModulatedConv2d(c, out_channels, 1, style_dim, demodulate=False) for c in chans)
+
+    def forward(self, w: torch.Tensor) -> list[torch.Tensor]:
+        """w (N, style) → outputs at every scale, coarse to fine: [(N, out, h_i, w_i)]."""
+        x = self.const.expand(w.shape[0], -1, -1, -1)
+        outs = []
+        for block, head in zip(self.blocks, self.heads):
+            x = block(x, w)
+            outs.append(head(x, w))
+        return outs
+
+
+class StyleGANDecoder(Decoder):
+    name = "stylegan"
+    joint = True
+
+    def __init__(self, spec: DecoderSpec, config: StyleGANConfig) -> None:
+        super().__init__(spec, config)
+        layers: list[nn.Module] = []
+        d = spec.latent_dim
+        for _ in range(config.mapping_layers):
+            layers += [nn.Linear(d, config.style_dim), nn.LeakyReLU(0.2)]
+            d = config.style_dim
+        self.mapping = nn.Sequential(*layers)
+        self.rgb_branch = SynthesisBranch(
+            spec.image_height, spec.image_width, 3 * spec.num_cameras, config.style_dim, config
+        )
+        self.bev_branch = SynthesisBranch(spec.bev_size, spec.bev_size, spec.bev_classes, config.style_dim, config)
+        weights = config.bev_class_weights or (1.0,) * spec.bev_classes
+        if len(weights) != spec.bev_classes:
+            raise ValueError(
+                f"stylegan.bev_class_weights has {len(weights)} entries for {spec.bev_classes} BEV classes"
+            )
+        self.register_buffer("bev_weights", torch.tensor(weights, dtype=torch.float32), persistent=False)
+
+    def multiscale(self, z: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """z (B, T, L) → ([rgb (B·T, NCAM·3, h, w)], [bev logits (B·T, C, h, w)]) coarse to fine."""
+        w = self.mapping(z.flatten(0, 1))  # (B·T, style)
+        return self.rgb_branch(w), self.bev_branch(w)
+
+    def forward(self, z: torch.Tensor) -> DecodedFrames:
+        b, t = z.shape[:2]
+        rgb, bev = self.multiscale(z)
+        s = self.spec
+        return DecodedFrames(
+            rgb=rgb[-1].reshape(b, t, s.num_cameras, 3, s.image_height, s.image_width),
+            bev_logits=bev[-1].reshape(b, t, s.bev_classes, s.bev_size, s.bev_size),
+        )
+
+    def loss(
+        self, z: torch.Tensor, rgb: torch.Tensor, bev: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """L2 on RGB (Gaussian likelihood) and cross-entropy on BEV (categorical), at the finest
+        ``loss_scales`` scales, coarser scales down-weighted by ``scale_decay`` each."""
+        cfg = self.config
+        rgb_outs, bev_outs = self.multiscale(z)
+        rgb_target = rgb.flatten(0, 1).flatten(1, 2)  # (B·T, NCAM·3, H, W)
+        bev_target = bev.flatten(0, 1)  # (B·T, Hb, Wb)
+        l_rgb = z.new_zeros(())
+        l_bev = z.new_zeros(())
+        n = min(cfg.loss_scales, len(rgb_outs), len(bev_outs))
+        for i in range(1, n + 1):
+            weight = cfg.scale_decay ** (i - 1)
+            pr, pb = rgb_outs[-i], bev_outs[-i]
+            tr = rgb_target if pr.shape[-2:] == rgb_target.shape[-2:] else F.adaptive_avg_pool2d(rgb_target, pr.shape[-2:])
+            tb = bev_target
+            if pb.shape[-2:] != tb.shape[-2:]:
+                tb = F.interpolate(tb[:, None].float(), size=pb.shape[-2:], mode="nearest")[:, 0].long()
+            l_rgb = l_rgb + weight * F.mse_loss(pr, tr)
+            l_bev = l_bev + weight * F.cross_entropy(pb, tb, weight=self.bev_weights)
+        terms = {"rgb": cfg.rgb_weight * l_rgb, "bev": cfg.bev_weight * l_bev}
+        return terms["rgb"] + terms["bev"], terms

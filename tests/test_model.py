@@ -1,0 +1,133 @@
+"""World-model modules: shapes, the GRU's form, the KL path to the policy, BC ablation, overfitting."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from wmgen.decoders.stylegan.config import StyleGANConfig
+from wmgen.model.encoder import EncoderConfig
+from wmgen.model.policy import PolicyConfig
+from wmgen.model.rssm import DreamerGRU, Gaussian, RSSMConfig, gaussian_kl
+from wmgen.model.vit import DinoV2ViT, ViTConfig
+from wmgen.model.world_model import WorldModel, WorldModelConfig
+
+B, T, IMG, BEV = 2, 4, 32, 32
+
+
+def tiny_config(mode: str = "wm", **kw) -> WorldModelConfig:
+    return WorldModelConfig(
+        encoder=EncoderConfig(vit=ViTConfig(image_size=IMG, patch_size=8, dim=32, depth=1, heads=2),
+                              dim=32, heads=8, blocks=4, obs_dim=32, route_grid=8),
+        rssm=RSSMConfig(state_dim=16, history_dim=32, hidden_dim=32, action_embed_dim=8),
+        policy=PolicyConfig(hidden_dim=32),
+        decoder_config={"style_dim": 32, "base_channels": 32, "min_channels": 16},
+        mode=mode, image_size=IMG, bev_size=BEV, **kw,
+    )
+
+
+def fake_batch(seed: int = 0, ncam: int = 1) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    from wmgen.sim.config import CameraConfig
+
+    cam = CameraConfig(width=IMG, height=IMG)
+    return {
+        "rgb": torch.rand(B, T, ncam, 3, IMG, IMG, generator=g),
+        "route": (torch.rand(B, T, 1, BEV, BEV, generator=g) > 0.8).float(),
+        "speed": torch.rand(B, T, 1, generator=g) * 30,
+        "action": torch.rand(B, T, 2, generator=g) * 2 - 1,
+        "ego_motion": torch.randn(B, T, 6, generator=g),
+        "bev": torch.randint(0, 5, (B, T, BEV, BEV), generator=g),
+        "intrinsics": torch.tensor(cam.intrinsics(), dtype=torch.float32).expand(B, ncam, 3, 3),
+        "extrinsics": torch.tensor(cam.extrinsics(), dtype=torch.float32).expand(B, ncam, 4, 4),
+    }
+
+
+def test_vit_shapes_and_position_interpolation():
+    vit = DinoV2ViT(ViTConfig(image_size=32, patch_size=8, dim=32, depth=2, heads=2))
+    assert vit(torch.rand(3, 3, 32, 32)).shape == (3, 1 + 16, 32)
+    # another input size reuses the stored grid, resized
+    assert vit(torch.rand(1, 3, 48, 64)).shape == (1, 1 + 6 * 8, 32)
+    with pytest.raises(ValueError, match="patch size"):
+        vit(torch.rand(1, 3, 30, 32))
+
+
+def test_dreamer_gru_form():
+    gru = DreamerGRU(4, 6)
+    assert gru.linear.bias is None  # one fused bias-free linear
+    assert gru.linear.out_features == 3 * 6 and gru.norm.normalized_shape == (18,)
+    # with zero pre-activations the update gate is sigmoid(-1): the state mostly persists
+    torch.nn.init.zeros_(gru.linear.weight)
+    h = torch.ones(2, 6)
+    out = gru(torch.zeros(2, 4), h)
+    expected = (1 - torch.sigmoid(torch.tensor(-1.0))) * h  # candidate tanh(0.5·0) = 0
+    assert torch.allclose(out, expected, atol=1e-6)
+
+
+def test_gaussian_kl_matches_closed_form():
+    q = Gaussian(torch.tensor([[0.5, -1.0]]), torch.tensor([[0.5, 2.0]]))
+    p = Gaussian(torch.zeros(1, 2), torch.ones(1, 2))
+    ref = torch.distributions.kl_divergence(
+        torch.distributions.Normal(q.mean, q.std), torch.distributions.Normal(p.mean, p.std)
+    ).sum(-1)
+    assert torch.allclose(gaussian_kl(q, p), ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("ncam", [1, 2])
+def test_world_model_shapes(ncam):
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config(num_cameras=ncam))
+    batch = fake_batch(ncam=ncam)
+    obs = model.encode(batch)
+    assert obs.shape == (B, T, 32)
+    roll = model.observe(obs, batch["action"])
+    assert roll.states.shape == (B, T, 16) and roll.histories.shape == (B, T, 32)
+    assert roll.actions.shape == (B, T, 2) and roll.actions.abs().max() <= 1
+    assert roll.prior.mean.shape == (B, T, 16) and roll.posterior.std.min() > 0
+    out = model.decode(roll)
+    assert out.rgb.shape == (B, T, ncam, 3, IMG, IMG) and out.bev.shape == (B, T, BEV, BEV)
+    imagined = model.imagine(roll.final, horizon=5)
+    assert imagined.states.shape == (B, 5, 16) and imagined.posterior is None
+    total, terms = model.loss(batch)
+    assert set(terms) >= {"rgb", "bev", "action", "kl", "kl_raw"} and torch.isfinite(total)
+
+
+def _policy_grad_from_kl(mode: str) -> float:
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config(mode=mode, switch_prob=0.0))
+    _, terms = model.loss(fake_batch())
+    if "kl" not in terms:
+        return 0.0
+    model.zero_grad()
+    terms["kl"].backward()
+    return sum(p.grad.abs().sum().item() for p in model.policy.parameters() if p.grad is not None)
+
+
+def test_kl_gradient_reaches_policy_only_in_wm_mode():
+    assert _policy_grad_from_kl("wm") > 0.0
+    assert _policy_grad_from_kl("bc") == 0.0
+
+
+def test_bc_mode_is_deterministic_and_has_no_kl():
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config(mode="bc"))
+    batch = fake_batch()
+    l1, t1 = model.loss(batch)
+    l2, _ = model.loss(batch)
+    assert "kl" not in t1 and torch.equal(l1, l2)
+
+
+def test_tiny_model_overfits_one_batch():
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config())
+    batch = fake_batch()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    first = None
+    for step in range(60):
+        total, _ = model.loss(batch, generator=g)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        first = first if first is not None else total.item()
+    assert total.item() < 0.5 * first, (first, total.item())

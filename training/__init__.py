@@ -1,0 +1,1 @@
+"""wmgen.training: see the README. Filled in by later issues."""

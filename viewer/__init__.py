@@ -1,0 +1,1 @@
+"""wmgen.viewer: see the README. Filled in by later issues."""

@@ -1,0 +1,184 @@
+"""The ``wmgen`` command line: thin dispatch to library functions.
+
+Every subcommand parses its arguments into the library's own config object and
+calls one function, the same function the tests call. Heavy modules are imported
+inside the command so that ``wmgen --help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Callable, Sequence
+
+from wmgen import __version__
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed as one clear line, exit code 2."""
+
+
+def _csv(value: str) -> list[str]:
+    items = [v.strip() for v in value.split(",") if v.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError("expected a comma-separated list, got an empty value")
+    return items
+
+
+def _shard_range(value: str) -> tuple[int, int]:
+    try:
+        start, end = (int(v) for v in value.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END (shard indices), got {value!r}") from None
+    if not 0 <= start < end:
+        raise argparse.ArgumentTypeError(f"need 0 <= START < END, got {value!r}")
+    return start, end
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from wmgen.data.collect import CollectConfig, collect
+
+    cfg = CollectConfig(
+        out=args.out,
+        preset=args.preset,
+        scenarios=tuple(args.scenarios),
+        episodes=args.episodes,
+        steps=args.steps,
+        workers=args.workers,
+        seed=args.seed,
+        drives_per_shard=args.drives_per_shard,
+        appearances=tuple(args.appearances) if args.appearances else None,
+        disturbances=args.disturb,
+        resume=args.resume,
+        shard_range=args.shard_range,
+    )
+    manifest = collect(cfg, progress=not args.quiet)
+    if args.rerun:
+        from wmgen.data.rerun_log import log_dataset_to_rerun
+
+        log_dataset_to_rerun(args.out, args.rerun)
+        print(f"wrote rerun recording {args.rerun}")
+    if not args.quiet:
+        from wmgen.data.info import dataset_info, format_info
+
+        print(format_info(dataset_info(args.out)))
+    del manifest
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from wmgen.data.info import dataset_info, format_info, validate_dataset
+
+    problems = validate_dataset(args.dir)
+    info = dataset_info(args.dir) if not problems else {"dir": str(args.dir)}
+    info["problems"] = problems
+    if args.json:
+        print(json.dumps(info, indent=2, default=str))
+    else:
+        if not problems:
+            print(format_info(info))
+        for p in problems:
+            print(f"error: {p}", file=sys.stderr)
+        if not problems:
+            print("valid: yes")
+    if args.rerun and not problems:
+        from wmgen.data.rerun_log import log_dataset_to_rerun
+
+        log_dataset_to_rerun(args.dir, args.rerun, max_drives=args.rerun_drives)
+        print(f"wrote rerun recording {args.rerun}")
+    return 1 if problems else 0
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from wmgen.sim.appearance import HELDOUT_APPEARANCES, TRAIN_APPEARANCES
+    from wmgen.sim.scenarios import SCENARIOS
+
+    if args.json:
+        rows = [
+            {"name": s.name, "env_id": s.env_id, "in_training": s.in_training,
+             "description": s.description, "route": s.route}
+            for s in SCENARIOS.values()
+        ]
+        print(json.dumps({"scenarios": rows, "train_appearances": list(TRAIN_APPEARANCES),
+                          "heldout_appearances": list(HELDOUT_APPEARANCES)}, indent=2))
+        return 0
+    for s in SCENARIOS.values():
+        tag = "training" if s.in_training else "held out of training"
+        print(f"{s.name}  ({s.env_id}, {tag})\n  {s.description}\n  route: {s.route}\n")
+    print(f"appearances for training: {', '.join(TRAIN_APPEARANCES)}")
+    print(f"appearances held out:     {', '.join(HELDOUT_APPEARANCES)}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="wmgen",
+        description="Latent generative world model for driving (Popov et al. 2024) on highway-env.",
+    )
+    parser.add_argument("--version", action="version", version=f"wmgen {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    def add(name: str, fn: Callable[[argparse.Namespace], int], help: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help)
+        p.set_defaults(func=fn)
+        return p
+
+    p = add("collect", cmd_collect, "Drive the privileged expert and record episode shards (HDF5) + manifest.")
+    p.add_argument("--out", required=True, help="dataset directory to create (or finish with --resume)")
+    p.add_argument("--preset", default="small", choices=["tiny", "small", "paper"], help="sensor preset (default: small)")
+    p.add_argument("--scenarios", type=_csv, default=["highway", "merge", "roundabout", "racetrack"],
+                   help="comma-separated scenario names (see `wmgen scenarios`)")
+    p.add_argument("--episodes", type=int, default=8, help="number of drives (default: 8)")
+    p.add_argument("--steps", type=int, default=200, help="frames per drive at 10 Hz (default: 200)")
+    p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default: 2)")
+    p.add_argument("--seed", type=int, default=0, help="global seed; each drive's seed derives from it")
+    p.add_argument("--drives-per-shard", type=int, default=4, help="drives per HDF5 shard (default: 4)")
+    p.add_argument("--appearances", type=_csv, default=None,
+                   help="comma-separated appearance variants (default: the training set)")
+    p.add_argument("--disturb", default="", metavar="SPEC",
+                   help="steering disturbances in every drive, e.g. '30@50:3,-30@120:3' (angle@start:frames)")
+    p.add_argument("--shard-range", type=_shard_range, default=None, metavar="START:END",
+                   help="collect only these shards of the plan (cluster fan-out); finish with --resume")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted collection in --out")
+    p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="also write a rerun recording of the drives")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+
+    p = add("info", cmd_info, "Summarise and validate a dataset directory (exit 1 when invalid).")
+    p.add_argument("dir", help="dataset directory written by `wmgen collect`")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a rerun recording of the drives")
+    p.add_argument("--rerun-drives", type=int, default=8, help="drives to put in the recording (default: 8)")
+
+    p = add("scenarios", cmd_scenarios, "List the driving scenarios, their routes and the appearance variants.")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (UserError, ValueError, FileNotFoundError, FileExistsError) as e:
+        if os.environ.get("WMGEN_DEBUG"):
+            raise
+        print(f"wmgen {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"wmgen {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

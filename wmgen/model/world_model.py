@@ -1,0 +1,260 @@
+"""The whole system of Popov et al. 2024 (Fig. 2): encoder → history → posterior/prior →
+policy → decoders, trained jointly with the ELBO (Eq. 1–2), and its BC ablation.
+
+Training step t of a T-frame episode (``observe``):
+  p_t = prior(H_{t-1}, a_{t-1})          a_{t-1} = the policy's previous action   (wm only)
+  q_t = posterior(o_t, H_{t-1}, a*_{t-1}) a*_{t-1} = the expert's previous action
+  s_t = sample of p_t with probability p (rollout switching), else a sample of q_t
+        (bc: the posterior mean, no prior)
+  a_t = π(s_t [, H_{t-1}]),  z_t = [s_t, H_{t-1}] → decoders,  H_t = GRU(H_{t-1}, s_t)
+
+Loss (``loss``): L2 RGB + CE BEV (the decoder's) + L1 action + balanced KL(q ‖ p) with
+free nats; every term is a mean over batch and time (a sum over time divided by T).
+
+Deployment (``act``): encoder → history → posterior → policy; the prior is not run.
+Imagination (``imagine``): prior rollouts under given actions or the policy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from wmgen.decoders.base import DecodedFrames, DecoderSpec
+from wmgen.decoders.registry import build_decoder
+from wmgen.model.encoder import EncoderConfig, PerceptionEncoder
+from wmgen.model.policy import DrivingPolicy, PolicyConfig
+from wmgen.model.rssm import RSSM, Gaussian, RSSMConfig, gaussian_kl
+
+MODES = ("wm", "bc")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    action_weight: float = 1.0  # L1 action (Laplace likelihood)
+    kl_weight: float = 1.0
+    kl_dyn: float = 0.75  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
+    kl_rep: float = 0.25  # weight of KL(q ‖ sg(p)): regularises the posterior
+    free_nats: float = 1.0  # per-step KL below this is not penalised
+
+    def __post_init__(self) -> None:
+        if self.free_nats < 0:
+            raise ValueError(f"loss.free_nats must be >= 0, got {self.free_nats}")
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    rssm: RSSMConfig = field(default_factory=RSSMConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    mode: str = "wm"  # "wm": world model + KL; "bc": the paper's ablation
+    switch_prob: float = 0.15  # p of continuing from the prior sample (MILE: 0.15)
+    decoder: str = "stylegan"  # the jointly trained decoder
+    decoder_config: dict = field(default_factory=dict)
+    # sensor geometry the model is built for (from the dataset manifest)
+    num_cameras: int = 1
+    image_size: int = 64
+    bev_size: int = 64
+    bev_classes: int = 5
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"model.mode must be one of {MODES}, got {self.mode!r}")
+        if not 0.0 <= self.switch_prob <= 1.0:
+            raise ValueError(f"model.switch_prob must be in [0, 1], got {self.switch_prob}")
+
+    @property
+    def latent_dim(self) -> int:
+        return self.rssm.state_dim + self.rssm.history_dim
+
+
+@dataclass
+class LatentState:
+    """What carries over between steps: H_t, s_t, and the last action a_t (B, ·)."""
+
+    history: torch.Tensor  # (B, Hd)
+    state: torch.Tensor  # (B, S)
+    action: torch.Tensor  # (B, 2)
+
+    def detach(self) -> "LatentState":
+        return LatentState(self.history.detach(), self.state.detach(), self.action.detach())
+
+    def index(self, i) -> "LatentState":
+        return LatentState(self.history[i], self.state[i], self.action[i])
+
+
+@dataclass
+class Rollout:
+    """A latent sequence (B, T, ·) from ``observe`` or ``imagine``."""
+
+    states: torch.Tensor  # s_t (B, T, S)
+    histories: torch.Tensor  # H_{t-1} (B, T, Hd): the history each step was conditioned on
+    actions: torch.Tensor  # policy (or commanded) action a_t (B, T, 2)
+    prior: Gaussian | None  # p_t, (B, T, S) each; None in bc mode
+    posterior: Gaussian | None  # q_t; None in imagination
+    final: LatentState
+
+    @property
+    def latents(self) -> torch.Tensor:
+        """z_t = [s_t, H_{t-1}] (B, T, S + Hd): the decoders' input."""
+        return torch.cat([self.states, self.histories], dim=-1)
+
+
+def _stack(gs: list[Gaussian]) -> Gaussian:
+    return Gaussian(torch.stack([g.mean for g in gs], 1), torch.stack([g.std for g in gs], 1))
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: WorldModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = PerceptionEncoder(cfg.encoder, route_size=cfg.bev_size)
+        self.rssm = RSSM(cfg.rssm, obs_dim=cfg.encoder.obs_dim)
+        self.policy = DrivingPolicy(cfg.policy, cfg.rssm.state_dim, cfg.rssm.history_dim)
+        spec = DecoderSpec(
+            latent_dim=cfg.latent_dim, num_cameras=cfg.num_cameras, image_height=cfg.image_size,
+            image_width=cfg.image_size, bev_size=cfg.bev_size, bev_classes=cfg.bev_classes,
+        )
+        self.decoder = build_decoder(cfg.decoder, spec, cfg.decoder_config)
+
+    # ------------------------------------------------------------------ state
+
+    def initial(self, batch_size: int, device: torch.device | str = "cpu") -> LatentState:
+        r = self.cfg.rssm
+        return LatentState(
+            history=torch.zeros(batch_size, r.history_dim, device=device),
+            state=torch.zeros(batch_size, r.state_dim, device=device),
+            action=torch.zeros(batch_size, 2, device=device),
+        )
+
+    def _act(self, s: torch.Tensor, h_prev: torch.Tensor) -> torch.Tensor:
+        return self.policy(s, h_prev)
+
+    # ------------------------------------------------------------------ training-time filtering
+
+    def encode(self, batch: dict) -> torch.Tensor:
+        """o (B, T, obs_dim) from a batch of the episode dataset."""
+        return self.encoder(
+            batch["rgb"], batch["route"], batch["speed"], batch["ego_motion"],
+            batch["intrinsics"], batch["extrinsics"], extra=batch.get("extra"),
+        )
+
+    def observe(
+        self, obs: torch.Tensor, expert_actions: torch.Tensor, state: LatentState | None = None,
+        generator: torch.Generator | None = None, switch_prob: float | None = None,
+    ) -> Rollout:
+        """Posterior filtering over o (B, T, O) with the expert's actions a* (B, T, 2)."""
+        b, t_len = obs.shape[:2]
+        bc = self.cfg.mode == "bc"
+        p_switch = self.cfg.switch_prob if switch_prob is None else switch_prob
+        state = state or self.initial(b, obs.device)
+        h, a_policy = state.history, state.action
+        a_expert = state.action  # a*_{t-1}; the episode's first step has no expert action before it
+        states, hists, acts, priors, posts = [], [], [], [], []
+        for t in range(t_len):
+            post = self.rssm.posterior(obs[:, t], h, a_expert)
+            if bc:
+                s = post.mean
+            else:
+                prior = self.rssm.prior(h, a_policy)
+                priors.append(prior)
+                s = post.rsample(generator)
+                if p_switch > 0 and t > 0:
+                    use_prior = torch.rand(b, 1, generator=generator, device=obs.device) < p_switch
+                    s = torch.where(use_prior, prior.rsample(generator), s)
+            a = self._act(s, h)
+            states.append(s)
+            hists.append(h)
+            acts.append(a)
+            posts.append(post)
+            h = self.rssm.history(h, s, a)
+            a_policy, a_expert = a, expert_actions[:, t]
+        return Rollout(
+            states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
+            prior=_stack(priors) if priors else None, posterior=_stack(posts),
+            final=LatentState(h, states[-1], a_policy),
+        )
+
+    def loss(
+        self, batch: dict, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The ELBO (negated) over the whole episode: (total, {term: value})."""
+        lc = self.cfg.loss
+        rollout = self.observe(self.encode(batch), batch["action"], generator=generator)
+        total, terms = self.decoder.loss(rollout.latents, batch["rgb"], batch["bev"])
+        terms = dict(terms)
+        terms["action"] = lc.action_weight * F.l1_loss(rollout.actions, batch["action"])
+        total = total + terms["action"]
+        if rollout.prior is not None:
+            q, p = rollout.posterior, rollout.prior
+            kl_dyn = gaussian_kl(q.detach(), p)  # (B, T)
+            kl_rep = gaussian_kl(q, p.detach())  # (B, T)
+            free = lc.free_nats
+            kl = lc.kl_dyn * kl_dyn.clamp(min=free).mean() + lc.kl_rep * kl_rep.clamp(min=free).mean()
+            terms["kl"] = lc.kl_weight * kl
+            terms["kl_raw"] = kl_dyn.mean().detach()  # the unclipped KL, for logging
+            total = total + terms["kl"]
+        return total, terms
+
+    # ------------------------------------------------------------------ deployment and imagination
+
+    @torch.no_grad()
+    def act(
+        self, state: LatentState, rgb: torch.Tensor, prev_rgb: torch.Tensor, route: torch.Tensor,
+        speed: torch.Tensor, ego_motion: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
+    ) -> tuple[torch.Tensor, LatentState]:
+        """One deployment step (batch-first, no time axis): returns a_t (B, 2) and the new state.
+
+        ``state.action`` must hold the action actually applied at t−1 (it stands in for
+        the expert's in the posterior).
+        """
+        obs = self.encoder(
+            rgb[:, None], route[:, None], speed[:, None], ego_motion[:, None], intrinsics, extrinsics,
+            prev_rgb=prev_rgb,
+        )[:, 0]  # (B, O)
+        h = state.history
+        s = self.rssm.posterior(obs, h, state.action).mean
+        a = self._act(s, h)
+        return a, LatentState(self.rssm.history(h, s, a), s, a)
+
+    @torch.no_grad()
+    def imagine(
+        self, state: LatentState, horizon: int,
+        actions: torch.Tensor | Callable[[int, torch.Tensor], torch.Tensor] | None = None,
+        sample: bool = False, generator: torch.Generator | None = None,
+    ) -> Rollout:
+        """Prior rollout of ``horizon`` steps from ``state``.
+
+        actions: None = follow the policy; a tensor (B, horizon, 2) = commanded actions;
+        a callable (k, policy_action) → action = e.g. the policy with a push at some steps.
+        ``sample`` draws from the prior instead of taking its mean.
+        """
+        h, a_prev = state.history, state.action
+        states, hists, acts, priors = [], [], [], []
+        for k in range(horizon):
+            prior = self.rssm.prior(h, a_prev)
+            s = prior.rsample(generator) if sample else prior.mean
+            a = self._act(s, h)
+            if isinstance(actions, torch.Tensor):
+                a = actions[:, k]
+            elif actions is not None:
+                a = actions(k, a)
+            states.append(s)
+            hists.append(h)
+            acts.append(a)
+            priors.append(prior)
+            h = self.rssm.history(h, s, a)
+            a_prev = a
+        return Rollout(
+            states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
+            prior=_stack(priors), posterior=None, final=LatentState(h, states[-1], a_prev),
+        )
+
+    @torch.no_grad()
+    def decode(self, rollout: Rollout, **options) -> DecodedFrames:
+        return self.decoder.decode(rollout.latents, **options)

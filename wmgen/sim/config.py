@@ -1,0 +1,151 @@
+"""Sensor configuration: cameras, BEV rasters, and the frames every sensor uses.
+
+Frames (stated once, used everywhere in wmgen):
+
+* **World frame W** — highway-env's ground plane with its y axis flipped:
+  ``x_W = x_hw``, ``y_W = -y_hw``, ``z_W`` up, ``yaw_W = -heading_hw``. This is a
+  proper right-handed frame (highway-env's own (x, y, heading) is right-handed only
+  with z pointing down), so traffic keeps to the right and left is +y.
+* **Ego frame E** — origin at the ego's centre on the ground, x forward, y left,
+  z up (ISO 8855 / ROS REP-103).
+* **Camera frame C** — OpenCV: x right, y down, z along the optical axis.
+  ``CameraConfig.extrinsics()`` is the 4×4 camera-to-ego transform ``T_E_C``.
+
+Units: metres, radians inside the code, degrees only in config fields whose
+name ends in ``_deg``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+BEV_CLASSES: tuple[str, ...] = ("off_road", "road", "lane_marking", "vehicle", "ego")
+"""Semantic classes of the BEV raster, in label order (uint8 values 0..4)."""
+
+# The camera axes expressed in the ego frame, before the mount's own rotation:
+# camera z (optical axis) = ego x (forward), camera x = ego -y (right), camera y = ego -z (down).
+_R_EGO_FROM_CAM_BASE = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def rotation_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Rotation matrix R = Rz(yaw) @ Ry(pitch) @ Rx(roll), angles in radians.
+
+    In the ego frame (x forward, y left, z up) a positive pitch tilts the x axis
+    down and a positive yaw turns it left.
+    """
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A pinhole camera rigidly mounted on the ego vehicle."""
+
+    name: str = "front"
+    width: int = 64  # pixels
+    height: int = 64  # pixels
+    fov_deg: float = 90.0  # horizontal field of view; fx = fy (square pixels)
+    position: tuple[float, float, float] = (0.5, 0.0, 1.6)  # mount point in the ego frame [m]
+    rotation_deg: tuple[float, float, float] = (0.0, 8.0, 0.0)  # roll, pitch (+ = down), yaw (+ = left)
+    max_distance: float = 150.0  # beyond this the ground fades into the horizon colour [m]
+
+    def __post_init__(self) -> None:
+        if self.width < 8 or self.height < 8:
+            raise ValueError(f"camera {self.name!r}: width/height must be >= 8, got {self.width}x{self.height}")
+        if not 10.0 <= self.fov_deg <= 170.0:
+            raise ValueError(f"camera {self.name!r}: fov_deg must be in [10, 170], got {self.fov_deg}")
+
+    def intrinsics(self) -> np.ndarray:
+        """3×3 pinhole matrix K; pixel centres sit at integer + 0.5 coordinates."""
+        f = 0.5 * self.width / math.tan(math.radians(self.fov_deg) / 2.0)
+        return np.array(
+            [[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]]
+        )
+
+    def extrinsics(self) -> np.ndarray:
+        """4×4 camera-to-ego transform T_E_C (maps camera-frame points into the ego frame)."""
+        roll, pitch, yaw = (math.radians(a) for a in self.rotation_deg)
+        t = np.eye(4)
+        t[:3, :3] = rotation_rpy(roll, pitch, yaw) @ _R_EGO_FROM_CAM_BASE
+        t[:3, 3] = self.position
+        return t
+
+
+@dataclass(frozen=True)
+class BEVConfig:
+    """An ego-centred, heading-aligned raster: up in the image is ego-forward, right is ego-right."""
+
+    size: int = 64  # pixels, square
+    resolution: float = 0.5  # metres per pixel
+    ego_row: float = 0.75  # row of the ego centre as a fraction of the height from the top
+
+    def __post_init__(self) -> None:
+        if self.size < 8:
+            raise ValueError(f"bev.size must be >= 8, got {self.size}")
+        if self.resolution <= 0:
+            raise ValueError(f"bev.resolution must be > 0 m/px, got {self.resolution}")
+        if not 0.0 < self.ego_row < 1.0:
+            raise ValueError(f"bev.ego_row must be in (0, 1), got {self.ego_row}")
+
+    @property
+    def extent_m(self) -> float:
+        return self.size * self.resolution
+
+    def ego_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        """Ego-frame points (..., 2) [m] to continuous (col, row) pixel coordinates (..., 2)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        col = self.size / 2.0 - xy[..., 1] / self.resolution
+        row = self.ego_row * self.size - xy[..., 0] / self.resolution
+        return np.stack([col, row], axis=-1)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Every sensor of a drive. The route raster shares the BEV's geometry."""
+
+    cameras: tuple[CameraConfig, ...] = field(default_factory=lambda: (CameraConfig(),))
+    bev: BEVConfig = field(default_factory=BEVConfig)
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            raise ValueError("sensors.cameras: at least one camera is required")
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"sensors.cameras: names must be unique, got {names}")
+        sizes = {(c.width, c.height) for c in self.cameras}
+        if len(sizes) != 1:
+            raise ValueError(f"sensors.cameras: all cameras must share one resolution, got {sorted(sizes)}")
+
+    def to_dict(self) -> dict:
+        return {
+            "cameras": [c.__dict__.copy() for c in self.cameras],
+            "bev": self.bev.__dict__.copy(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SensorConfig":
+        cams = tuple(
+            CameraConfig(**{**c, "position": tuple(c["position"]), "rotation_deg": tuple(c["rotation_deg"])})
+            for c in d["cameras"]
+        )
+        return cls(cameras=cams, bev=BEVConfig(**d["bev"]))
+
+
+SENSOR_PRESETS: dict[str, SensorConfig] = {
+    # tests: seconds on a CPU
+    "tiny": SensorConfig(cameras=(CameraConfig(width=32, height=32),), bev=BEVConfig(size=32, resolution=1.0)),
+    # CPU training in under an hour
+    "small": SensorConfig(cameras=(CameraConfig(width=64, height=64),), bev=BEVConfig(size=64, resolution=0.5)),
+    # the paper's scale: 192×192 BEV at 0.2 m/px; 224×224 camera for a patch-14 DINOv2
+    "paper": SensorConfig(
+        cameras=(CameraConfig(width=224, height=224),), bev=BEVConfig(size=192, resolution=0.2)
+    ),
+}

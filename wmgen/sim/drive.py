@@ -1,0 +1,144 @@
+"""One recorded drive: world + privileged expert + sensors + disturbances.
+
+This is where the simulator, the expert and the sensors meet. ``record_drive``
+returns a ``DriveRecord`` whose fields are the ones a dataset shard stores (see
+``docs/dev/CONTRACTS.md``); ``wmgen.data`` writes it to disk.
+
+Order of events at frame t: the sensors observe the world, the expert picks its
+action (the label), a scheduled disturbance may override the steering (the
+applied action), and the world advances to frame t + 1. A drive stops early
+after a crash or after leaving the road (the frame of the event is kept).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from wmgen.sim.config import SensorConfig
+
+ARRAY_FIELDS: dict[str, tuple[str, int | None]] = {
+    # name: (dtype, number of trailing dims or None for "see shape check")
+    "rgb": ("uint8", 4),
+    "bev": ("uint8", 2),
+    "route": ("uint8", 2),
+    "speed": ("float32", 0),
+    "action": ("float32", 1),
+    "applied_action": ("float32", 1),
+    "disturbed": ("bool", 0),
+    "ego_motion": ("float32", 1),
+    "ego_pose": ("float32", 1),
+    "crashed": ("bool", 0),
+    "on_road": ("bool", 0),
+    "reward": ("float32", 0),
+}
+"""Per-frame arrays of a drive, leading dimension T (frames)."""
+
+
+@dataclass(frozen=True)
+class DriveSpec:
+    """What to drive: everything needed to reproduce a drive exactly."""
+
+    scenario: str
+    seed: int
+    appearance: str
+    steps: int
+    disturbances: str = ""  # wmgen.sim.disturbance spec, e.g. "30@50:3,-30@120:3"; "" = none
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"drive steps must be >= 1, got {self.steps}")
+
+
+@dataclass
+class DriveRecord:
+    """A recorded drive. ``arrays`` follow ``ARRAY_FIELDS``; ``constants`` are per drive."""
+
+    attrs: dict
+    arrays: dict[str, np.ndarray]
+    constants: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return int(self.arrays["speed"].shape[0])
+
+
+def relative_motion(prev_pose: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """6-DoF pose of ``pose`` in the ego frame of ``prev_pose`` (both W-frame x, y, yaw).
+
+    Returns (dx, dy, dz, droll, dpitch, dyaw); the ground is flat, so dz, roll and
+    pitch are zero.
+    """
+    dx, dy = pose[0] - prev_pose[0], pose[1] - prev_pose[1]
+    c, s = math.cos(prev_pose[2]), math.sin(prev_pose[2])
+    dyaw = math.atan2(math.sin(pose[2] - prev_pose[2]), math.cos(pose[2] - prev_pose[2]))
+    return np.array([c * dx + s * dy, -s * dx + c * dy, 0.0, 0.0, 0.0, dyaw], dtype=np.float32)
+
+
+def record_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
+    """Drive ``spec`` with the privileged expert and record every sensor at 10 Hz."""
+    # Heavy imports stay local so that `wmgen --help` and data reading do not import the simulator.
+    from wmgen.sim.disturbance import DisturbanceSchedule, parse_disturbances
+    from wmgen.sim.expert import PrivilegedExpert
+    from wmgen.sim.sensors import SensorSuite
+    from wmgen.sim.world import DrivingWorld
+
+    world = DrivingWorld(spec.scenario, spec.seed)
+    world.reset()
+    expert = PrivilegedExpert(world)
+    expert.reset()
+    suite = SensorSuite(sensors)
+    schedule = DisturbanceSchedule(parse_disturbances(spec.disturbances))
+    # Sensor noise has its own stream so that it never changes the traffic.
+    noise_rng = np.random.default_rng([spec.seed, 0x5E15])
+
+    frames: dict[str, list] = {name: [] for name in ARRAY_FIELDS}
+    prev_pose = None
+    crashed = off_road = False
+    for t in range(spec.steps):
+        scene = world.scene_state()
+        obs = suite.render(scene, spec.appearance, noise_rng)
+        pose = np.asarray(world.ego_pose, dtype=np.float64)
+        label = np.asarray(expert.act(), dtype=np.float32)
+        applied, active = schedule.apply(t, label)
+        result = world.step(applied)
+
+        frames["rgb"].append(obs["rgb"])
+        frames["bev"].append(obs["bev"])
+        frames["route"].append(obs["route"])
+        frames["speed"].append(scene.speed)
+        frames["action"].append(label)
+        frames["applied_action"].append(np.asarray(applied, dtype=np.float32))
+        frames["disturbed"].append(active)
+        frames["ego_motion"].append(
+            np.zeros(6, np.float32) if prev_pose is None else relative_motion(prev_pose, pose)
+        )
+        frames["ego_pose"].append(pose.astype(np.float32))
+        frames["crashed"].append(result.crashed)
+        frames["on_road"].append(result.on_road)
+        frames["reward"].append(result.reward)
+        prev_pose = pose
+        crashed |= bool(result.crashed)
+        off_road |= not result.on_road
+        if result.crashed or not result.on_road or result.terminated:
+            break
+
+    arrays = {
+        name: np.asarray(values, dtype=ARRAY_FIELDS[name][0]) for name, values in frames.items()
+    }
+    attrs = {
+        "scenario": spec.scenario,
+        "seed": int(spec.seed),
+        "appearance": spec.appearance,
+        "steps": int(arrays["speed"].shape[0]),
+        "requested_steps": int(spec.steps),
+        "crashed": crashed,
+        "off_road": off_road,
+        "disturbances": json.dumps(schedule.to_json()),
+        "camera_names": json.dumps([c.name for c in sensors.cameras]),
+    }
+    constants = {"intrinsics": suite.intrinsics, "extrinsics": suite.extrinsics}
+    return DriveRecord(attrs=attrs, arrays=arrays, constants=constants)
