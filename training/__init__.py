@@ -1,1 +1,1 @@
-"""wmgen.training: see the README. Filled in by later issues."""
+"""Training: the joint ELBO loop, checkpoints, distributed set-up. Installed as ``wmgen.training``."""

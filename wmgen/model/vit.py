@@ -34,6 +34,7 @@ class ViTConfig:
     heads: int = 4  # (ViT-S/14: 6)
     mlp_ratio: float = 4.0
     layerscale_init: float = 0.1  # DINOv2 trains with 1e-5; larger learns faster from scratch
+    pos_grid: int | None = None  # side of the stored position-embedding grid; None = image_size // patch_size
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch_size:
@@ -45,7 +46,8 @@ class ViTConfig:
 
     @property
     def grid(self) -> int:
-        return self.image_size // self.patch_size
+        """Side of the stored position-embedding grid (DINOv2 releases store 37 = 518 / 14)."""
+        return self.pos_grid or self.image_size // self.patch_size
 
 
 class PatchEmbed(nn.Module):

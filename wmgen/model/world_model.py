@@ -17,7 +17,7 @@ Imagination (``imagine``): prior rollouts under given actions or the policy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 import torch
@@ -29,6 +29,7 @@ from wmgen.decoders.registry import build_decoder
 from wmgen.model.encoder import EncoderConfig, PerceptionEncoder
 from wmgen.model.policy import DrivingPolicy, PolicyConfig
 from wmgen.model.rssm import RSSM, Gaussian, RSSMConfig, gaussian_kl
+from wmgen.model.vit import ViTConfig
 
 MODES = ("wm", "bc")
 
@@ -71,6 +72,23 @@ class WorldModelConfig:
     @property
     def latent_dim(self) -> int:
         return self.rssm.state_dim + self.rssm.history_dim
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WorldModelConfig":
+        """Rebuild from ``to_dict`` output; unknown fields are an error naming them."""
+        d = dict(d)
+        try:
+            enc = dict(d.pop("encoder"))
+            enc["vit"] = ViTConfig(**enc["vit"])
+            return cls(
+                encoder=EncoderConfig(**enc), rssm=RSSMConfig(**d.pop("rssm")),
+                policy=PolicyConfig(**d.pop("policy")), loss=LossConfig(**d.pop("loss")), **d,
+            )
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"model config: {e}; the config was written by another wmgen version") from e
 
 
 @dataclass
@@ -146,12 +164,16 @@ class WorldModel(nn.Module):
 
     def observe(
         self, obs: torch.Tensor, expert_actions: torch.Tensor, state: LatentState | None = None,
-        generator: torch.Generator | None = None, switch_prob: float | None = None,
+        generator: torch.Generator | None = None, switch_prob: float | None = None, sample: bool = True,
     ) -> Rollout:
-        """Posterior filtering over o (B, T, O) with the expert's actions a* (B, T, 2)."""
+        """Posterior filtering over o (B, T, O) with the expert's actions a* (B, T, 2).
+
+        ``sample=False`` follows the posterior means without switching (deterministic:
+        inspection, decoding, reports).
+        """
         b, t_len = obs.shape[:2]
         bc = self.cfg.mode == "bc"
-        p_switch = self.cfg.switch_prob if switch_prob is None else switch_prob
+        p_switch = (self.cfg.switch_prob if switch_prob is None else switch_prob) if sample else 0.0
         state = state or self.initial(b, obs.device)
         h, a_policy = state.history, state.action
         a_expert = state.action  # a*_{t-1}; the episode's first step has no expert action before it
@@ -163,7 +185,7 @@ class WorldModel(nn.Module):
             else:
                 prior = self.rssm.prior(h, a_policy)
                 priors.append(prior)
-                s = post.rsample(generator)
+                s = post.rsample(generator) if sample else post.mean
                 if p_switch > 0 and t > 0:
                     use_prior = torch.rand(b, 1, generator=generator, device=obs.device) < p_switch
                     s = torch.where(use_prior, prior.rsample(generator), s)
@@ -179,6 +201,10 @@ class WorldModel(nn.Module):
             prior=_stack(priors) if priors else None, posterior=_stack(posts),
             final=LatentState(h, states[-1], a_policy),
         )
+
+    def forward(self, batch: dict, generator: torch.Generator | None = None):
+        """Training forward = the loss (so DistributedDataParallel can wrap the model)."""
+        return self.loss(batch, generator)
 
     def loss(
         self, batch: dict, generator: torch.Generator | None = None

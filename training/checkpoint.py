@@ -1,0 +1,193 @@
+"""Checkpoints: folders of JSON + safetensors, written atomically, never unpickled.
+
+A run directory::
+
+    RUN/train_config.json            the TrainConfig of the run
+    RUN/metrics.jsonl                one JSON line per logged step
+    RUN/latest.json                  {"checkpoint": "step_000400"}   <- replaced atomically
+    RUN/step_000400/
+        config.json                  WorldModelConfig: rebuilds the model on its own
+        model.safetensors            the model's weights
+        training_state.safetensors   optimizer moments + RNG state
+        training_state.json          step, optimizer/scheduler hyper-parameters, seeds
+        provenance.json              wmgen/torch versions, git commit, data manifest hash, command
+
+A checkpoint folder is written under a temporary name and renamed into place,
+then ``latest.json`` is replaced: a kill at any moment leaves the previous
+checkpoint intact and pointed to. ``RUN/step_*`` folders are also what
+``--checkpoint`` accepts elsewhere (``RUN`` itself resolves through latest.json).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from wmgen.model.world_model import WorldModel, WorldModelConfig
+
+CHECKPOINT_FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder is missing, incomplete or from an incompatible version."""
+
+
+def write_json_atomic(path: Path, data) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+            text=True, timeout=5,
+        )
+        return out.stdout.strip() if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def provenance(data_dir: str | None) -> dict:
+    import wmgen
+
+    manifest = Path(data_dir) / "manifest.json" if data_dir else None
+    return {
+        "wmgen_version": wmgen.__version__,
+        "torch_version": torch.__version__,
+        "git_commit": git_commit(),
+        "data_dir": str(data_dir) if data_dir else None,
+        "data_manifest_sha256": file_sha256(manifest) if manifest and manifest.is_file() else None,
+        "command": " ".join(sys.argv),
+        "created_unix": time.time(),
+    }
+
+
+def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    """Split an optimizer state dict into flat tensors (safetensors) and JSON-able rest."""
+    sd = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict] = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"optim.{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(pid), {})[k] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _optimizer_state(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state: dict[int, dict] = {}
+    for key, v in tensors.items():
+        if key.startswith("optim."):
+            _, pid, name = key.split(".", 2)
+            state.setdefault(int(pid), {})[name] = v
+    for pid, st in meta["scalars"].items():
+        state.setdefault(int(pid), {}).update(st)
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save_checkpoint(
+    run_dir: str | os.PathLike, model: WorldModel, optimizer: torch.optim.Optimizer, scheduler, step: int,
+    extra_state: dict, provenance_info: dict, keep: int = 2,
+) -> Path:
+    """Write RUN/step_XXXXXX atomically, point latest.json at it, keep the newest ``keep``."""
+    run_dir = Path(run_dir)
+    name = f"step_{step:06d}"
+    final = run_dir / name
+    tmp = run_dir / f".{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    write_json_atomic(tmp / "config.json", {"format": CHECKPOINT_FORMAT, "model": model.cfg.to_dict()})
+    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+              str(tmp / "model.safetensors"))
+    tensors, optim_meta = _optimizer_tensors(optimizer)
+    tensors["rng.torch"] = torch.get_rng_state()
+    save_file(tensors, str(tmp / "training_state.safetensors"))
+    write_json_atomic(tmp / "training_state.json", {
+        "step": step, "optimizer": optim_meta,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None, **extra_state,
+    })
+    write_json_atomic(tmp / "provenance.json", provenance_info)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    write_json_atomic(run_dir / "latest.json", {"checkpoint": name, "step": step})
+    old = sorted(p for p in run_dir.glob("step_*") if p.is_dir() and p.name != name)
+    for p in old[: max(0, len(old) - (keep - 1))]:
+        shutil.rmtree(p, ignore_errors=True)
+    return final
+
+
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """A checkpoint folder from a run dir (via latest.json) or a step_* folder."""
+    path = Path(path)
+    if (path / "latest.json").is_file():
+        try:
+            name = json.loads((path / "latest.json").read_text())["checkpoint"]
+        except (json.JSONDecodeError, KeyError) as e:
+            raise CheckpointError(f"{path / 'latest.json'}: unreadable ({e}); point --checkpoint at a step_* folder") from e
+        path = path / name
+    if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
+        raise CheckpointError(
+            f"{path}: not a wmgen checkpoint (needs config.json and model.safetensors); "
+            f"give a run directory written by `wmgen train` or one of its step_* folders"
+        )
+    return path
+
+
+def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[WorldModel, dict]:
+    """Rebuild a model from a checkpoint's config alone and load its weights.
+
+    Returns (model in eval mode, {"config": ..., "provenance": ..., "path": ...}).
+    """
+    ckpt = resolve_checkpoint(path)
+    meta = json.loads((ckpt / "config.json").read_text())
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{ckpt / 'config.json'}: checkpoint format {meta.get('format')!r}, this wmgen reads "
+            f"{CHECKPOINT_FORMAT}; retrain or use the wmgen version that wrote it"
+        )
+    model = WorldModel(WorldModelConfig.from_dict(meta["model"]))
+    state = load_file(str(ckpt / "model.safetensors"), device=str(device))
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{ckpt / 'model.safetensors'}: weights do not match the config "
+            f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
+    prov_path = ckpt / "provenance.json"
+    prov = json.loads(prov_path.read_text()) if prov_path.is_file() else {}
+    return model.to(device).eval(), {"config": meta["model"], "provenance": prov, "path": str(ckpt)}
+
+
+def load_training_state(
+    ckpt: Path, optimizer: torch.optim.Optimizer, scheduler
+) -> dict:
+    """Restore optimizer, scheduler and torch RNG from a checkpoint; returns training_state.json."""
+    meta = json.loads((ckpt / "training_state.json").read_text())
+    tensors = load_file(str(ckpt / "training_state.safetensors"))
+    optimizer.load_state_dict(_optimizer_state(tensors, meta["optimizer"]))
+    if scheduler is not None and meta.get("scheduler") is not None:
+        scheduler.load_state_dict(meta["scheduler"])
+    torch.set_rng_state(tensors["rng.torch"])
+    return meta

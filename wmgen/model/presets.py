@@ -1,0 +1,81 @@
+"""Named model sizes shared by the CLI and the tests.
+
+``tiny``  — tests: seconds on a CPU.
+``small`` — trains on a 2-core CPU in under an hour.
+``paper`` — the paper's scale: DINOv2 ViT-S/14 featurizer, 512-d o_t and s_t,
+            224×224 camera, 192×192 BEV; for GPUs.
+
+The sensor geometry (cameras, image and BEV sizes) comes from the dataset the
+model trains on, so a preset is combined with the dataset's ``SensorConfig``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from wmgen.model.encoder import EncoderConfig
+from wmgen.model.policy import PolicyConfig
+from wmgen.model.rssm import RSSMConfig
+from wmgen.model.vit import ViTConfig
+from wmgen.model.world_model import WorldModelConfig
+from wmgen.sim.config import BEV_CLASSES, SensorConfig
+
+MODEL_PRESETS: dict[str, WorldModelConfig] = {
+    "tiny": WorldModelConfig(
+        encoder=EncoderConfig(
+            vit=ViTConfig(image_size=32, patch_size=8, dim=32, depth=1, heads=2),
+            dim=32, heads=8, blocks=4, obs_dim=32, route_grid=8,
+        ),
+        rssm=RSSMConfig(state_dim=16, history_dim=32, hidden_dim=32, action_embed_dim=8),
+        policy=PolicyConfig(hidden_dim=32),
+        decoder_config={"style_dim": 32, "base_channels": 32, "min_channels": 16},
+        image_size=32, bev_size=32,
+    ),
+    "small": WorldModelConfig(
+        encoder=EncoderConfig(
+            vit=ViTConfig(image_size=64, patch_size=8, dim=96, depth=3, heads=4),
+            dim=96, heads=8, blocks=4, obs_dim=128, route_grid=16,
+        ),
+        rssm=RSSMConfig(state_dim=64, history_dim=128, hidden_dim=128, action_embed_dim=16),
+        policy=PolicyConfig(hidden_dim=128),
+        decoder_config={"style_dim": 96, "base_channels": 96, "min_channels": 32},
+        image_size=64, bev_size=64,
+    ),
+    "paper": WorldModelConfig(
+        encoder=EncoderConfig(
+            # ViT-S/14 (DINOv2-small): load real weights with --featurizer-weights
+            vit=ViTConfig(image_size=224, patch_size=14, dim=384, depth=12, heads=6, layerscale_init=1e-5,
+                          pos_grid=37),
+            dim=384, heads=8, blocks=4, obs_dim=512, route_grid=24,
+        ),
+        rssm=RSSMConfig(state_dim=512, history_dim=1024, hidden_dim=1024, action_embed_dim=64),
+        policy=PolicyConfig(hidden_dim=512),
+        decoder_config={"style_dim": 512, "base_channels": 512, "min_channels": 64},
+        image_size=224, bev_size=192,
+    ),
+}
+
+
+def model_preset(name: str, sensors: SensorConfig | None = None, **overrides) -> WorldModelConfig:
+    """The preset ``name``, fitted to ``sensors`` (the dataset's), with field overrides."""
+    if name not in MODEL_PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; known presets: {', '.join(MODEL_PRESETS)}")
+    cfg = MODEL_PRESETS[name]
+    if sensors is not None:
+        cam = sensors.cameras[0]
+        if cam.width != cam.height:
+            raise ValueError(
+                f"sensors.cameras: the model needs square images, got {cam.width}x{cam.height}"
+            )
+        patch = cfg.encoder.vit.patch_size
+        if cam.width % patch:
+            raise ValueError(
+                f"camera width {cam.width} is not a multiple of the preset's ViT patch size {patch}; "
+                f"collect with a matching --preset"
+            )
+        vit = replace(cfg.encoder.vit, image_size=cam.width)
+        cfg = replace(
+            cfg, encoder=replace(cfg.encoder, vit=vit), num_cameras=len(sensors.cameras),
+            image_size=cam.width, bev_size=sensors.bev.size, bev_classes=len(BEV_CLASSES),
+        )
+    return replace(cfg, **overrides) if overrides else cfg
