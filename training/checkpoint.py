@@ -32,12 +32,13 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from wmgen.errors import WmgenError
 from wmgen.model.world_model import WorldModel, WorldModelConfig
 
 CHECKPOINT_FORMAT = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(WmgenError, ValueError):
     """A checkpoint folder is missing, incomplete or from an incompatible version."""
 
 

@@ -49,6 +49,10 @@ class DistributedContext:
         ids = [self.local_rank] if self.device.type == "cuda" else None
         return DistributedDataParallel(model, device_ids=ids, find_unused_parameters=find_unused)
 
+    def barrier(self) -> None:
+        if self.enabled:
+            tdist.barrier()
+
     def barrier_if_needed(self, step: int, every: int, last: int) -> None:
         """Keep ranks together around rank 0's checkpoint writes."""
         if self.enabled and (step % every == 0 or step == last):

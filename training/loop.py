@@ -21,11 +21,12 @@ import torch
 from wmgen.training.checkpoint import (
     load_training_state, provenance, resolve_checkpoint, save_checkpoint, write_json_atomic,
 )
+from wmgen.errors import WmgenError
 from wmgen.training.config import TrainConfig
 from wmgen.training.distributed import DistributedContext
 
 
-class TrainingError(RuntimeError):
+class TrainingError(WmgenError, RuntimeError):
     """Training cannot go on (non-finite loss, mismatched resume, ...)."""
 
 
@@ -91,17 +92,23 @@ def train(cfg: TrainConfig) -> dict:
 
     start_step = 0
     ckpt = None
-    if run.exists() and any(run.iterdir()):
-        if not cfg.resume:
-            raise FileExistsError(f"{run} exists and is not empty; pass --resume to continue it or pick a new --out")
-        if (run / "latest.json").is_file():
-            _check_resume(run, cfg)
+    if dist.is_main:  # rank 0 alone decides about the run directory, the others follow
+        if run.exists() and any(run.iterdir()):
+            if not cfg.resume:
+                raise FileExistsError(
+                    f"{run} exists and is not empty; pass --resume to continue it or pick a new --out"
+                )
+            if (run / "latest.json").is_file():
+                _check_resume(run, cfg)
+        elif cfg.resume and not run.exists():
+            raise FileNotFoundError(f"{run}: nothing to resume (the directory does not exist)")
+        if cfg.resume and (run / "latest.json").is_file():
             ckpt = resolve_checkpoint(run)
-    elif cfg.resume and not run.exists():
-        raise FileNotFoundError(f"{run}: nothing to resume (the directory does not exist)")
-    if dist.is_main:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "train_config.json", cfg.to_dict())
+    dist.barrier()
+    if not dist.is_main and cfg.resume and (run / "latest.json").is_file():
+        ckpt = resolve_checkpoint(run)
 
     torch.manual_seed(cfg.seed + dist.rank)
     dataset = EpisodeWindowDataset(cfg.data, window=cfg.window, stride=cfg.stride)
@@ -124,7 +131,8 @@ def train(cfg: TrainConfig) -> dict:
         model.load_state_dict(load_file(str(ckpt / "model.safetensors"), device=str(device)))
         state = load_training_state(ckpt, optimizer, scheduler)
         start_step = int(state["step"])
-    train_model = dist.wrap(model, find_unused=cfg.mode == "bc")
+    # bc never runs the prior, and coarse decoder heads beyond loss_scales get no gradient
+    train_model = dist.wrap(model, find_unused=True)
 
     sampler = StepSampler(len(dataset), cfg.batch_size, cfg.steps, start_step, cfg.seed, dist.rank, dist.world_size)
     loader = torch.utils.data.DataLoader(
@@ -145,6 +153,11 @@ def train(cfg: TrainConfig) -> dict:
         bar = tqdm(total=cfg.steps, initial=start_step, desc=f"train {cfg.mode}", unit="step", dynamic_ncols=True)
     generator = torch.Generator(device=device)
     use_amp = cfg.amp and device.type == "cuda"
+    recon_log = None
+    if cfg.rerun and dist.is_main:
+        from wmgen.training.visualize import ReconstructionLogger
+
+        recon_log = ReconstructionLogger(cfg.rerun)
     model.train()
     step = start_step
     terms_f: dict[str, float] = {}
@@ -184,13 +197,13 @@ def train(cfg: TrainConfig) -> dict:
                 last_ckpt = save_checkpoint(
                     run, model, optimizer, scheduler, step, {"seed": cfg.seed}, prov, keep=cfg.keep_checkpoints,
                 )
-                if cfg.rerun:
-                    from wmgen.training.visualize import log_reconstructions
-
-                    log_reconstructions(model, batch, cfg.rerun, step)
+                if recon_log is not None:
+                    recon_log.log(model, batch, step)
         dist.barrier_if_needed(step, cfg.checkpoint_every, cfg.steps)
     if bar is not None:
         bar.close()
+    if recon_log is not None:
+        recon_log.close()
     wall = time.perf_counter() - t0
     dist.shutdown()
     done = step - start_step

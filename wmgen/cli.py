@@ -14,9 +14,10 @@ import sys
 from typing import Callable, Sequence
 
 from wmgen import __version__
+from wmgen.errors import WmgenError
 
 
-class UserError(Exception):
+class UserError(WmgenError):
     """A problem with the user's input: printed as one clear line, exit code 2."""
 
 
@@ -94,6 +95,37 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 1 if problems else 0
 
 
+def _overrides(items: list[str] | None) -> dict:
+    """--set key=value (JSON values) into a dict of WorldModelConfig overrides."""
+    out: dict = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--set expects KEY=VALUE (e.g. switch_prob=0.3), got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    cfg = TrainConfig(
+        data=args.data, out=args.out, preset=args.preset, mode=args.mode, steps=args.steps,
+        batch_size=args.batch_size, lr=args.lr, window=args.window, seed=args.seed,
+        loader_workers=args.loader_workers, device=args.device, amp=args.amp, resume=args.resume,
+        rerun=args.rerun, model_overrides=_overrides(args.set), progress=not args.quiet,
+    )
+    summary = train(cfg)
+    print(json.dumps(summary, indent=2) if args.json else
+          f"trained {summary['steps']} steps ({summary['steps_this_call']} now) in {summary['wall_s']:.1f} s, "
+          f"{summary['episodes_per_s']:.2f} episodes/s; checkpoint {summary['checkpoint']}")
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from wmgen.sim.appearance import HELDOUT_APPEARANCES, TRAIN_APPEARANCES
     from wmgen.sim.scenarios import SCENARIOS
@@ -157,6 +189,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a rerun recording of the drives")
     p.add_argument("--rerun-drives", type=int, default=8, help="drives to put in the recording (default: 8)")
 
+    p = add("train", cmd_train, "Train the world model (--mode wm) or the behaviour-cloning ablation (--mode bc).")
+    p.add_argument("--data", required=True, help="dataset directory written by `wmgen collect`")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl)")
+    p.add_argument("--preset", default="small", choices=["tiny", "small", "paper"], help="model preset (default: small)")
+    p.add_argument("--mode", default="wm", choices=["wm", "bc"], help="wm: world model + KL; bc: the ablation")
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps (default: the preset's)")
+    p.add_argument("--batch-size", type=int, default=None, help="episodes per step per process (default: preset's)")
+    p.add_argument("--lr", type=float, default=None, help="peak 1cycle learning rate (default: preset's)")
+    p.add_argument("--window", type=int, default=12, help="frames per episode (default: 12)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--loader-workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
+    p.add_argument("--amp", action="store_true", help="bfloat16 autocast on CUDA")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a model config field (JSON value), e.g. --set switch_prob=0.3; repeatable")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="log reconstructions at each checkpoint")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
     p = add("scenarios", cmd_scenarios, "List the driving scenarios, their routes and the appearance variants.")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     return parser
@@ -170,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (UserError, ValueError, FileNotFoundError, FileExistsError) as e:
+    except (UserError, WmgenError, ValueError, FileNotFoundError, FileExistsError) as e:
         if os.environ.get("WMGEN_DEBUG"):
             raise
         print(f"wmgen {args.command}: error: {e}", file=sys.stderr)

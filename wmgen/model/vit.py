@@ -118,7 +118,8 @@ class DinoV2ViT(nn.Module):
         self.patch_embed = PatchEmbed(cfg.patch_size, cfg.dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.grid**2, cfg.dim))
-        self.mask_token = nn.Parameter(torch.zeros(1, cfg.dim))  # unused here; kept so official weights load
+        # unused here (masked-image pre-training only); kept so official weights load as they are
+        self.mask_token = nn.Parameter(torch.zeros(1, cfg.dim), requires_grad=False)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.dim, eps=1e-6)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
