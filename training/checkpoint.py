@@ -27,6 +27,7 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -168,7 +169,10 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
             f"{ckpt / 'config.json'}: checkpoint format {meta.get('format')!r}, this wmgen reads "
             f"{CHECKPOINT_FORMAT}; retrain or use the wmgen version that wrote it"
         )
-    model = WorldModel(WorldModelConfig.from_dict(meta["model"]))
+    cfg = WorldModelConfig.from_dict(meta["model"])
+    # the weights below already hold any DINOv2 featurizer: don't read the original file again
+    cfg = replace(cfg, encoder=replace(cfg.encoder, featurizer_weights=None))
+    model = WorldModel(cfg)
     state = load_file(str(ckpt / "model.safetensors"), device=str(device))
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
