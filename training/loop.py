@@ -207,8 +207,12 @@ def train(cfg: TrainConfig) -> dict:
     wall = time.perf_counter() - t0
     dist.shutdown()
     done = step - start_step
-    return {
+    summary = {
         "run": str(run), "steps": step, "steps_this_call": done, "wall_s": wall,
+        "world_size": dist.world_size,
         "episodes_per_s": done * cfg.batch_size * dist.world_size / wall if wall > 0 else 0.0,
         "final": terms_f, "checkpoint": str(last_ckpt) if last_ckpt else None,
     }
+    if dist.is_main:
+        write_json_atomic(run / "train_summary.json", summary)
+    return summary

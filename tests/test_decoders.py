@@ -1,0 +1,76 @@
+"""Every registered decoder: shapes, a training step, save -> load identical, decoding imagination."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from wmgen.decoders import DECODERS, DecoderSpec, build_decoder, load_decoder, save_decoder
+from wmgen.decoders.registry import decoder_class
+
+SPEC = DecoderSpec(latent_dim=24, num_cameras=2, image_height=32, image_width=32, bev_size=16, bev_classes=5)
+SMALL = {"stylegan": {"style_dim": 16, "base_channels": 16, "min_channels": 8}}
+
+
+@pytest.fixture(params=sorted(DECODERS))
+def decoder(request):
+    torch.manual_seed(0)
+    return build_decoder(request.param, SPEC, SMALL.get(request.param))
+
+
+def _targets(b=2, t=3):
+    g = torch.Generator().manual_seed(1)
+    rgb = torch.rand(b, t, SPEC.num_cameras, 3, SPEC.image_height, SPEC.image_width, generator=g)
+    bev = torch.randint(0, SPEC.bev_classes, (b, t, SPEC.bev_size, SPEC.bev_size), generator=g)
+    return torch.randn(b, t, SPEC.latent_dim, generator=g), rgb, bev
+
+
+def test_shapes_and_value_range(decoder):
+    z, _, _ = _targets()
+    out = decoder.decode(z)
+    assert out.rgb.shape == (2, 3, 2, 3, 32, 32)
+    assert out.bev_logits.shape == (2, 3, 5, 16, 16) and out.bev.shape == (2, 3, 16, 16)
+    assert out.rgb.min() >= 0 and out.rgb.max() <= 1
+
+
+def test_one_training_step_lowers_the_loss(decoder):
+    z, rgb, bev = _targets()
+    opt = torch.optim.Adam(decoder.parameters(), lr=1e-2)
+    before, terms = decoder.loss(z, rgb, bev)
+    assert {"rgb", "bev"} <= set(terms)
+    for _ in range(5):
+        loss, _ = decoder.loss(z, rgb, bev)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after, _ = decoder.loss(z, rgb, bev)
+    assert after < before
+
+
+def test_save_load_is_identical(decoder, tmp_path):
+    z, _, _ = _targets()
+    save_decoder(decoder, tmp_path / "dec")
+    loaded = load_decoder(tmp_path / "dec")
+    assert type(loaded) is type(decoder) and loaded.spec == decoder.spec
+    assert torch.equal(loaded.decode(z).rgb, decoder.decode(z).rgb)
+
+
+def test_decodes_an_imagined_rollout():
+    from test_model import fake_batch, tiny_config
+    from wmgen.model.world_model import WorldModel
+
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config()).eval()
+    batch = fake_batch()
+    with torch.no_grad():
+        roll = model.observe(model.encode(batch), batch["action"], sample=False)
+        imagined = model.imagine(roll.final, horizon=6, actions=lambda k, a: a.clamp(-0.2, 0.2))
+    out = model.decode(imagined)
+    assert out.rgb.shape[:2] == (2, 6) and torch.isfinite(out.rgb).all()
+
+
+def test_unknown_decoder_lists_the_known_ones(tmp_path):
+    with pytest.raises(ValueError, match="registered decoders: .*stylegan"):
+        decoder_class("nope")
+    with pytest.raises(FileNotFoundError, match="decoder.json"):
+        load_decoder(tmp_path)
