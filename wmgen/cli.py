@@ -126,6 +126,25 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_decoders(args: argparse.Namespace) -> int:
+    from wmgen.decoders.registry import DECODERS, decoder_module
+
+    rows = []
+    for name, entry in DECODERS.items():
+        try:
+            decoder_module(name)
+            status = "installed"
+        except ImportError as e:
+            status = f"not installed: {e}"
+        rows.append({"name": name, "status": status, "description": entry.description})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            print(f"{r['name']:10s} {r['status']}\n           {r['description']}")
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from wmgen.sim.appearance import HELDOUT_APPEARANCES, TRAIN_APPEARANCES
     from wmgen.sim.scenarios import SCENARIOS
@@ -208,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="log reconstructions at each checkpoint")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("decoders", cmd_decoders, "List the registered decoders and whether their dependencies are installed.")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
 
     p = add("scenarios", cmd_scenarios, "List the driving scenarios, their routes and the appearance variants.")
     p.add_argument("--json", action="store_true", help="machine-readable output")
