@@ -131,3 +131,21 @@ def test_tiny_model_overfits_one_batch():
         opt.step()
         first = first if first is not None else total.item()
     assert total.item() < 0.5 * first, (first, total.item())
+
+
+def test_presets_and_dotted_overrides():
+    from wmgen.model.presets import MODEL_PRESETS, model_preset
+    from wmgen.sim.config import SENSOR_PRESETS
+
+    for name in MODEL_PRESETS:  # each model preset fits its own sensor preset
+        cfg = model_preset(name, SENSOR_PRESETS[name])
+        assert cfg.image_size == SENSOR_PRESETS[name].cameras[0].width
+        assert cfg.bev_size == SENSOR_PRESETS[name].bev.size
+    cfg = model_preset("tiny", **{"switch_prob": 0.3, "rssm.state_dim": 8, "decoder_config.style_dim": 8})
+    assert cfg.switch_prob == 0.3 and cfg.rssm.state_dim == 8 and cfg.decoder_config["style_dim"] == 8
+    assert cfg.decoder_config["base_channels"] == 32  # the rest of the dict is kept
+    with pytest.raises(ValueError, match="unknown model config field 'nope'"):
+        model_preset("tiny", **{"rssm.nope": 1})
+    with pytest.raises(ValueError, match="patch size"):
+        model_preset("small", SENSOR_PRESETS["tiny"].__class__(
+            cameras=(SENSOR_PRESETS["tiny"].cameras[0].__class__(width=36, height=36),)))

@@ -132,6 +132,19 @@ def _default_scenarios() -> list[str]:
     return training_scenarios()
 
 
+def _check_names(args: dict) -> None:
+    """Refuse unknown scenarios, appearances and bad disturbance specs before any work starts."""
+    from wmgen.sim.appearance import get_appearance
+    from wmgen.sim.disturbance import parse_disturbances
+    from wmgen.sim.scenarios import get_scenario
+
+    for name in args["scenarios"]:
+        get_scenario(name)
+    for name in args["appearances"]:
+        get_appearance(name)
+    parse_disturbances(args["disturbances"])
+
+
 def _default_appearances() -> list[str]:
     try:
         from wmgen.sim.appearance import TRAIN_APPEARANCES
@@ -344,6 +357,8 @@ def collect(
     out = Path(cfg.out)
     sensors = json.loads(json.dumps(SENSOR_PRESETS[cfg.preset].to_dict()))
     args = cfg.dataset_args()
+    if drive_fn is record_drive:
+        _check_names(args)
     manifest = _open_manifest(out, cfg, args, sensors)
     start, end = cfg.shard_range or (0, manifest.num_shards)
     shards = range(start, min(end, manifest.num_shards))

@@ -11,7 +11,7 @@ model trains on, so a preset is combined with the dataset's ``SensorConfig``.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, is_dataclass, replace
 
 from wmgen.model.encoder import EncoderConfig
 from wmgen.model.policy import PolicyConfig
@@ -78,4 +78,27 @@ def model_preset(name: str, sensors: SensorConfig | None = None, **overrides) ->
             cfg, encoder=replace(cfg.encoder, vit=vit), num_cameras=len(sensors.cameras),
             image_size=cam.width, bev_size=sensors.bev.size, bev_classes=len(BEV_CLASSES),
         )
-    return replace(cfg, **overrides) if overrides else cfg
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg, overrides: dict):
+    """Dataclass ``cfg`` with fields replaced; dotted keys reach nested configs
+    (``encoder.featurizer_weights``, ``rssm.state_dim``, ``decoder_config.style_dim``)."""
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        if not is_dataclass(cfg) or head not in {f.name for f in fields(cfg)}:
+            names = ", ".join(f.name for f in fields(cfg)) if is_dataclass(cfg) else "-"
+            raise ValueError(f"unknown model config field {key!r}; fields here: {names}")
+        current = getattr(cfg, head)
+        if rest:
+            if isinstance(current, dict):
+                value = {**current, **_nest(rest, value)}
+            else:
+                value = apply_overrides(current, {rest: value})
+        cfg = replace(cfg, **{head: value})
+    return cfg
+
+
+def _nest(dotted: str, value) -> dict:
+    head, _, rest = dotted.partition(".")
+    return {head: _nest(rest, value) if rest else value}

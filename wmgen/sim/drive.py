@@ -137,7 +137,7 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
         "requested_steps": int(spec.steps),
         "crashed": crashed,
         "off_road": off_road,
-        "disturbances": json.dumps(schedule.to_json()),
+        "disturbances": schedule.to_json(),
         "camera_names": json.dumps([c.name for c in sensors.cameras]),
     }
     constants = {"intrinsics": suite.intrinsics, "extrinsics": suite.extrinsics}
