@@ -74,3 +74,19 @@ def test_unknown_decoder_lists_the_known_ones(tmp_path):
         decoder_class("nope")
     with pytest.raises(FileNotFoundError, match="decoder.json"):
         load_decoder(tmp_path)
+
+
+def test_modulated_conv_equals_stylegan2_per_sample_weights():
+    import torch.nn.functional as F
+
+    from wmgen.decoders.stylegan.model import ModulatedConv2d
+
+    torch.manual_seed(0)
+    conv = ModulatedConv2d(8, 6, 3, style_dim=5)
+    x, w = torch.randn(4, 8, 9, 9), torch.randn(4, 5)
+    style = conv.affine(w)
+    weight = conv.scale * conv.weight[None] * style[:, None, :, None, None]  # (N, Cout, Cin, k, k)
+    weight = weight * torch.rsqrt(weight.pow(2).sum(dim=(2, 3, 4), keepdim=True) + 1e-8)
+    ref = F.conv2d(x.reshape(1, 32, 9, 9), weight.reshape(24, 8, 3, 3), padding=1, groups=4)
+    ref = ref.reshape(4, 6, 9, 9) + conv.bias[None, :, None, None]
+    assert torch.allclose(conv(x, w), ref, atol=1e-5)

@@ -149,3 +149,17 @@ def test_presets_and_dotted_overrides():
     with pytest.raises(ValueError, match="patch size"):
         model_preset("small", SENSOR_PRESETS["tiny"].__class__(
             cameras=(SENSOR_PRESETS["tiny"].cameras[0].__class__(width=36, height=36),)))
+
+
+def test_decode_frames_subsamples_the_reconstruction():
+    from dataclasses import replace
+
+    from wmgen.model.world_model import LossConfig
+
+    torch.manual_seed(0)
+    model = WorldModel(replace(tiny_config(), loss=LossConfig(decode_frames=2)))
+    seen = []
+    original = model.decoder.loss
+    model.decoder.loss = lambda z, rgb, bev: (seen.append(z.shape[1]), original(z, rgb, bev))[1]
+    total, _ = model.loss(fake_batch())
+    assert seen == [2] and torch.isfinite(total)

@@ -42,16 +42,15 @@ class ModulatedConv2d(nn.Module):
         self.padding = kernel // 2
 
     def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        b, cin, h, wd = x.shape
-        style = self.affine(w)  # (B, Cin)
-        weight = self.scale * self.weight[None] * style[:, None, :, None, None]  # (B, Cout, Cin, k, k)
+        # Modulating the activations and demodulating the output equals StyleGAN2's per-sample
+        # weights exactly, with one ordinary convolution instead of a grouped one (~10x faster on CPU).
+        style = self.affine(w)  # (N, Cin)
+        weight = self.scale * self.weight  # (Cout, Cin, k, k)
+        y = F.conv2d(x * style[:, :, None, None], weight, padding=self.padding)  # (N, Cout, H, W)
         if self.demodulate:
-            weight = weight * torch.rsqrt(weight.pow(2).sum(dim=(2, 3, 4), keepdim=True) + 1e-8)
-        cout = weight.shape[1]
-        # one grouped convolution applies every sample's own kernel
-        y = F.conv2d(x.reshape(1, b * cin, h, wd), weight.reshape(b * cout, cin, *weight.shape[-2:]),
-                     padding=self.padding, groups=b)  # (1, B·Cout, H, W)
-        return y.reshape(b, cout, h, wd) + self.bias[None, :, None, None]
+            demod = torch.rsqrt(style.pow(2) @ weight.pow(2).sum(dim=(2, 3)).t() + 1e-8)  # (N, Cout)
+            y = y * demod[:, :, None, None]
+        return y + self.bias[None, :, None, None]
 
 
 class StyleBlock(nn.Module):

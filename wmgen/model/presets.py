@@ -17,7 +17,7 @@ from wmgen.model.encoder import EncoderConfig
 from wmgen.model.policy import PolicyConfig
 from wmgen.model.rssm import RSSMConfig
 from wmgen.model.vit import ViTConfig
-from wmgen.model.world_model import WorldModelConfig
+from wmgen.model.world_model import LossConfig, WorldModelConfig
 from wmgen.sim.config import BEV_CLASSES, SensorConfig
 
 MODEL_PRESETS: dict[str, WorldModelConfig] = {
@@ -38,7 +38,8 @@ MODEL_PRESETS: dict[str, WorldModelConfig] = {
         ),
         rssm=RSSMConfig(state_dim=64, history_dim=128, hidden_dim=128, action_embed_dim=16),
         policy=PolicyConfig(hidden_dim=128),
-        decoder_config={"style_dim": 96, "base_channels": 96, "min_channels": 32},
+        loss=LossConfig(decode_frames=4),
+        decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16},
         image_size=64, bev_size=64,
     ),
     "paper": WorldModelConfig(

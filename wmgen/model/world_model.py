@@ -41,10 +41,15 @@ class LossConfig:
     kl_dyn: float = 0.75  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
     kl_rep: float = 0.25  # weight of KL(q ‖ sg(p)): regularises the posterior
     free_nats: float = 1.0  # per-step KL below this is not penalised
+    # reconstruct only this many random frames of each episode (an unbiased estimate of the
+    # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
+    decode_frames: int | None = None
 
     def __post_init__(self) -> None:
         if self.free_nats < 0:
             raise ValueError(f"loss.free_nats must be >= 0, got {self.free_nats}")
+        if self.decode_frames is not None and self.decode_frames < 1:
+            raise ValueError(f"loss.decode_frames must be >= 1 or None, got {self.decode_frames}")
 
 
 @dataclass(frozen=True)
@@ -212,7 +217,12 @@ class WorldModel(nn.Module):
         """The ELBO (negated) over the whole episode: (total, {term: value})."""
         lc = self.cfg.loss
         rollout = self.observe(self.encode(batch), batch["action"], generator=generator)
-        total, terms = self.decoder.loss(rollout.latents, batch["rgb"], batch["bev"])
+        z, rgb, bev = rollout.latents, batch["rgb"], batch["bev"]
+        t_len = z.shape[1]
+        if lc.decode_frames is not None and lc.decode_frames < t_len:
+            idx = torch.randperm(t_len, generator=generator, device=z.device)[: lc.decode_frames].sort().values
+            z, rgb, bev = z[:, idx], rgb[:, idx], bev[:, idx]
+        total, terms = self.decoder.loss(z, rgb, bev)
         terms = dict(terms)
         terms["action"] = lc.action_weight * F.l1_loss(rollout.actions, batch["action"])
         total = total + terms["action"]
