@@ -21,19 +21,5 @@ def test_torchrun_two_cpu_processes(tiny_dataset, tmp_path):
     latest = json.loads((run / "latest.json").read_text())
     assert latest["step"] == 2
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 1  # rank 0 logs alone, at the last step
-    # each rank printed its summary; both saw a world of 2 processes: 2 episodes per step in all
-    summaries = [json.loads(s) for s in _json_blocks(out.stdout)]
-    assert len(summaries) == 2 and all(s["steps"] == 2 for s in summaries)
-
-
-def _json_blocks(text: str) -> list[str]:
-    blocks, depth, cur = [], 0, []
-    for line in text.splitlines():
-        if line.startswith("{") and depth == 0:
-            cur = []
-        depth += line.count("{") - line.count("}")
-        cur.append(line)
-        if depth == 0 and cur and cur[0].startswith("{"):
-            blocks.append("\n".join(cur))
-            cur = []
-    return blocks
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["steps"] == 2
