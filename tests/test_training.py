@@ -27,6 +27,7 @@ def test_train_writes_checkpoint_that_rebuilds_from_config(tiny_dataset, tmp_pat
     assert ckpt.name == "step_000006"
     for name in ("config.json", "model.safetensors", "training_state.safetensors", "provenance.json"):
         assert (ckpt / name).is_file(), name
+    assert json.loads((ckpt / "config.json").read_text())["sensors"]["bev"]["size"] == 32
     prov = json.loads((ckpt / "provenance.json").read_text())
     assert prov["data_manifest_sha256"] and prov["wmgen_version"]
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()

@@ -6,7 +6,7 @@ A run directory::
     RUN/metrics.jsonl                one JSON line per logged step
     RUN/latest.json                  {"checkpoint": "step_000400"}   <- replaced atomically
     RUN/step_000400/
-        config.json                  WorldModelConfig: rebuilds the model on its own
+        config.json                  WorldModelConfig (rebuilds the model on its own) + sensor config
         model.safetensors            the model's weights
         training_state.safetensors   optimizer moments + RNG state
         training_state.json          step, optimizer/scheduler hyper-parameters, seeds
@@ -110,7 +110,7 @@ def _optimizer_state(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
 
 def save_checkpoint(
     run_dir: str | os.PathLike, model: WorldModel, optimizer: torch.optim.Optimizer, scheduler, step: int,
-    extra_state: dict, provenance_info: dict, keep: int = 2,
+    extra_state: dict, provenance_info: dict, keep: int = 2, sensors: dict | None = None,
 ) -> Path:
     """Write RUN/step_XXXXXX atomically, point latest.json at it, keep the newest ``keep``."""
     run_dir = Path(run_dir)
@@ -119,7 +119,10 @@ def save_checkpoint(
     tmp = run_dir / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    write_json_atomic(tmp / "config.json", {"format": CHECKPOINT_FORMAT, "model": model.cfg.to_dict()})
+    # the sensor config travels with the model: deployment must render exactly what it trained on
+    write_json_atomic(tmp / "config.json", {
+        "format": CHECKPOINT_FORMAT, "model": model.cfg.to_dict(), "sensors": sensors,
+    })
     save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
               str(tmp / "model.safetensors"))
     tensors, optim_meta = _optimizer_tensors(optimizer)
@@ -160,7 +163,7 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[WorldModel, dict]:
     """Rebuild a model from a checkpoint's config alone and load its weights.
 
-    Returns (model in eval mode, {"config": ..., "provenance": ..., "path": ...}).
+    Returns (model in eval mode, {"config", "sensors" (SensorConfig dict), "provenance", "path"}).
     """
     ckpt = resolve_checkpoint(path)
     meta = json.loads((ckpt / "config.json").read_text())
@@ -182,7 +185,9 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         )
     prov_path = ckpt / "provenance.json"
     prov = json.loads(prov_path.read_text()) if prov_path.is_file() else {}
-    return model.to(device).eval(), {"config": meta["model"], "provenance": prov, "path": str(ckpt)}
+    return model.to(device).eval(), {
+        "config": meta["model"], "sensors": meta.get("sensors"), "provenance": prov, "path": str(ckpt),
+    }
 
 
 def load_training_state(

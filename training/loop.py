@@ -112,7 +112,8 @@ def train(cfg: TrainConfig) -> dict:
 
     torch.manual_seed(cfg.seed + dist.rank)
     dataset = EpisodeWindowDataset(cfg.data, window=cfg.window, stride=cfg.stride)
-    model_cfg = build_model_config(cfg, dataset.sensor_config)
+    sensors = dict(dataset.sensor_config)
+    model_cfg = build_model_config(cfg, sensors)
     model = WorldModel(model_cfg).to(device)
     decay, no_decay = [], []
     for n, p in model.named_parameters():
@@ -196,6 +197,7 @@ def train(cfg: TrainConfig) -> dict:
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 last_ckpt = save_checkpoint(
                     run, model, optimizer, scheduler, step, {"seed": cfg.seed}, prov, keep=cfg.keep_checkpoints,
+                    sensors=sensors,
                 )
                 if recon_log is not None:
                     recon_log.log(model, batch, step)
