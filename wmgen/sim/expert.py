@@ -9,8 +9,9 @@ Recipe (measured in the probe, see /work/shared/PROBE.md):
 2. A yield rule (merge, roundabout, intersection): other vehicles are predicted
    along their own lanes and routes for a few seconds; the ego's path is predicted
    "if I go now" (along its route, accelerating towards its cruise speed). The first
-   point where both come within ``conflict_radius_m`` of each other within
-   ``time_window_s`` becomes a virtual stopped car that IDM brakes for.
+   ego position closer to the other than a conflict radius (smaller for near-parallel
+   headings than for crossing ones) at times less than ``time_window_s`` apart becomes
+   a virtual stopped car, ``stop_margin_m`` before it, that IDM brakes for.
 3. Routes with a destination end in a virtual stopped car at the end of the route.
 4. Commands are mapped into ContinuousAction's range, and never ask for reverse
    at standstill (IDM can).
@@ -49,11 +50,15 @@ class PrivilegedExpert:
     """Drives a ``DrivingWorld``; ``act()`` returns the wmgen action for the current frame.
 
     horizon_s / dt_s:   prediction horizon and time step of the yield rule [s].
-    time_window_s:      two vehicles within ``conflict_radius_m`` at times less than this
+    time_window_s:      two vehicles closer than a conflict radius at times less than this
                         apart are in conflict [s] (a required time gap).
+    conflict_radius_m / crossing_radius_m: centre distance that is a conflict for
+                        near-parallel / crossing headings [m].
     go_acceleration:    acceleration of the ego's "if I go now" path [m/s²].
     stop_margin_m:      where to stop, before the first conflicting ego position [m].
     max_braking:        deceleration that decides whether the ego can still stop [m/s²].
+    commit_speed:       above this speed an ego that can no longer stop before the conflict
+                        drives on to clear it rather than stop in the other's path [m/s].
     """
 
     def __init__(
@@ -62,21 +67,25 @@ class PrivilegedExpert:
         horizon_s: float = 4.0,
         dt_s: float = 0.1,
         time_window_s: float = 1.0,
-        conflict_radius_m: float = 3.5,
+        conflict_radius_m: float = 3.0,
+        crossing_radius_m: float = 5.0,
         go_acceleration: float = 2.0,
         sensing_radius_m: float = 70.0,
         stop_margin_m: float = 3.0,
-        max_braking: float = 4.0,
+        max_braking: float = 5.0,
+        commit_speed: float = 3.0,
     ) -> None:
         self.world = world
         self.horizon_s = horizon_s
         self.times = np.arange(0.0, horizon_s + 1e-9, dt_s)  # (K,)
         self.window_steps = int(round(time_window_s / dt_s))
         self.conflict_radius_m = conflict_radius_m
+        self.crossing_radius_m = crossing_radius_m
         self.go_acceleration = go_acceleration
         self.sensing_radius_m = sensing_radius_m
         self.stop_margin_m = stop_margin_m
         self.max_braking = max_braking
+        self.commit_speed = commit_speed
         self._shadow: _ShadowIDM | None = None
         self.last_conflict: dict | None = None  # debugging aid: the conflict braked for
 
@@ -156,28 +165,35 @@ class PrivilegedExpert:
     def _yield_acceleration(self) -> float:
         """IDM acceleration for the first predicted conflict (``+inf`` when there is none)."""
         world, ego = self.world, self.world.ego
-        ego_xy, ego_s = self._ego_go_path()  # (K, 2), (K,)
+        ego_xy, ego_h, ego_s = self._ego_go_path()  # (K, 2), (K,), (K,)
         k = len(self.times)
         lag = np.abs(np.arange(k)[:, None] - np.arange(k)[None, :]) <= self.window_steps  # (K, K)
-        first, culprit = k, None
+        stop_s, culprit = math.inf, None
         for v in world.road.vehicles:
             if v is ego or np.linalg.norm(v.position - ego.position) > self.sensing_radius_m:
                 continue
             if self._is_follower(ego, v):
                 continue
-            other = self._predict(v)  # (K, 2)
+            other, other_h = self._predict(v)  # (K, 2), (K,)
             d = np.linalg.norm(ego_xy[:, None, :] - other[None, :, :], axis=-1)  # (K, K)
-            hits = np.nonzero(((d < self.conflict_radius_m) & lag).any(axis=1))[0]
-            if hits.size and hits[0] < first:
-                first, culprit = int(hits[0]), v
+            # Side by side (near-parallel paths) two cars need less room than crossing ones.
+            parallel = np.abs(np.cos(ego_h[:, None] - other_h[None, :])) > 0.9
+            near = d < np.where(parallel, self.conflict_radius_m, self.crossing_radius_m)  # (K, K)
+            if not (near & lag).any():  # never there at about the same time: no conflict
+                continue
+            # Stop before the ego's path first comes near the other's path at all: that
+            # entry point stays put while the other approaches (the timed one does not).
+            entry = float(ego_s[int(np.nonzero(near.any(axis=1))[0][0])])
+            if entry < stop_s:
+                stop_s, culprit = entry, v
         if culprit is None:
             return math.inf
-        # The first conflicting ego position is conflict_radius_m from the other's centre;
-        # stop the ego's centre stop_margin_m before it so that its front stays clear.
-        gap = float(ego_s[first]) - self.stop_margin_m
-        self.last_conflict = {"step": first, "gap_m": gap, "other": culprit}
+        # The entry point is a conflict radius from the other's path; stop the ego's
+        # centre stop_margin_m before it so that its front stays clear.
+        gap = stop_s - self.stop_margin_m
+        self.last_conflict = {"gap_m": gap, "other": culprit}
         v = max(ego.speed, 0.0)
-        if gap < v * v / (2.0 * self.max_braking) and gap < 0.5 * v:
+        if v > self.commit_speed and stop_s < v * v / (2.0 * self.max_braking):
             # Committed: it cannot stop before the conflict any more. Brake only for a car
             # in front; otherwise braking would leave it standing in the other's path.
             ahead = np.dot(culprit.position - ego.position, ego.direction) > 0
@@ -201,13 +217,13 @@ class PrivilegedExpert:
         t_reach = (v_max - v0) / a
         s = np.where(t < t_reach, v0 * t + 0.5 * a * t**2, v0 * t_reach + 0.5 * a * t_reach**2 + v_max * (t - t_reach))
         lanes = world.route_lanes(ahead_m=float(s[-1]) + 5.0)
-        return _along(lanes, s), s
+        return (*_along(lanes, s), s)
 
-    def _predict(self, v) -> np.ndarray:
-        """(K, 2) predicted positions of another vehicle at ``self.times`` (constant speed)."""
+    def _predict(self, v) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 2) positions and (K,) headings of another vehicle at ``self.times`` (constant speed)."""
         s = max(v.speed, 0.0) * self.times
         if not isinstance(v, ControlledVehicle):
-            return v.position[None, :] + s[:, None] * v.direction[None, :]
+            return v.position[None, :] + s[:, None] * v.direction[None, :], np.full(len(s), v.heading)
         net = self.world.road.network
         index = v.target_lane_index
         lane = net.get_lane(index)
@@ -222,17 +238,17 @@ class PrivilegedExpert:
             index, lane = nxt, net.get_lane(nxt)
             lanes.append((lane, 0.0, lane.length))
             total += lane.length
-        path = _along(lanes, s)
+        path, heading = _along(lanes, s)
         offset = v.position - lanes[0][0].position(lanes[0][1], 0.0)  # lateral offset, fading out
-        return path + offset[None, :] * np.exp(-self.times / 0.6)[:, None]
+        return path + offset[None, :] * np.exp(-self.times / 0.6)[:, None], heading
 
 
-def _along(lanes: list[tuple[object, float, float]], s: np.ndarray) -> np.ndarray:
-    """Positions (highway-env frame) at arc lengths ``s`` along consecutive lane pieces.
+def _along(lanes: list[tuple[object, float, float]], s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (K, 2) and headings (K,) (highway-env frame) at arc lengths ``s`` along lane pieces.
 
     Beyond the last piece the path continues straight along its final heading.
     """
-    out = np.zeros((len(s), 2))
+    out, heading = np.zeros((len(s), 2)), np.zeros(len(s))
     starts = np.cumsum([0.0] + [s1 - s0 for _, s0, s1 in lanes])  # arc length at each piece start
     for i, si in enumerate(s):
         j = min(int(np.searchsorted(starts, si, side="right")) - 1, len(lanes) - 1)
@@ -242,6 +258,8 @@ def _along(lanes: list[tuple[object, float, float]], s: np.ndarray) -> np.ndarra
             end = lane.position(s1, 0.0)
             h = lane.heading_at(s1)
             out[i] = end + (local - s1) * np.array([math.cos(h), math.sin(h)])
+            heading[i] = h
         else:
             out[i] = lane.position(local, 0.0)
-    return out
+            heading[i] = lane.heading_at(local)
+    return out, heading

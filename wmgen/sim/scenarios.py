@@ -36,6 +36,9 @@ def _base_config() -> dict:
         "offroad_terminal": False,
         "show_trajectories": False,
         "render_agent": False,
+        # Traffic's IDM also sees cars on the next/previous lane segment (highway-env >= 1.12),
+        # so it brakes for an ego standing just past a segment boundary (roundabout, junctions).
+        "neighbour_vehicles_connected_lanes": True,
     }
 
 
@@ -150,7 +153,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         description=(
             "A straight multi-lane motorway (3-5 lanes, 20-40 IDM/MOBIL cars at a random density). "
             "The expert cruises at up to 25 m/s and overtakes with MOBIL. "
-            "Expert benchmark: 0/20 crashes. In the training set."
+            "Expert benchmark: 0/20 crashes, 0/20 off-road, 21.7 m/s. In the training set."
         ),
         route="The lane the ego is in, continued straight ahead (no destination).",
         in_training=True,
@@ -164,7 +167,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         description=(
             "A 2-3 lane motorway with an on-ramp of random length; ramp traffic merges into the "
             "rightmost lane the ego starts in. The expert yields to merging cars. "
-            "Expert benchmark: 0/20 crashes. In the training set."
+            "Expert benchmark: 0/20 crashes, 0/20 off-road. In the training set."
         ),
         route="The lane the ego is in, continued along the motorway past the merge (no destination).",
         in_training=True,
@@ -179,7 +182,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "A roundabout of random radius (16-30 m) with 1-2 circulating lanes and 3-7 cars; the ego "
             "enters from the south and leaves at a random exit. The expert yields to circulating and "
             "entering traffic and stops at the end of the exit road. "
-            "Expert benchmark: 0/20 crashes. In the training set."
+            "Expert benchmark: 0/20 crashes, 0/20 off-road. In the training set."
         ),
         route=(
             "From the ego's lane through the roundabout to the seed's exit (east, north or west), "
@@ -197,7 +200,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         description=(
             "A closed circuit with curves: one of highway-env's racetrack, large racetrack or oval "
             "(random length and 2-3 lanes), with 1-5 slow IDM cars. Speed limit 10 m/s. "
-            "Expert benchmark: 0/20 crashes. In the training set."
+            "Expert benchmark: 0/20 crashes, 0/20 off-road. In the training set."
         ),
         route="The lane the ego is in, continued around the circuit (no destination).",
         in_training=True,
@@ -212,7 +215,8 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "A four-way unsignalled crossing; the ego comes from the south on the minor road and turns "
             "right, goes straight or turns left (random per seed). Higher-priority traffic never yields "
             "to the ego; the expert predicts it and waits for a gap, then stops at the end of the exit "
-            "road. Expert benchmark: see benchmarks/results/expert.md. In the training set."
+            "road. Expert benchmark: 1/20 crashes (5 %, exactly at the limit; traffic cars also crash "
+            "into each other and can block the crossing). In the training set, to be re-checked."
         ),
         route=(
             "From the ego's approach lane across the crossing to the seed's destination o1 (right), "
