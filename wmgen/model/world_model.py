@@ -8,8 +8,9 @@ Training step t of a T-frame episode (``observe``):
         (bc: the posterior mean, no prior)
   a_t = π(s_t [, H_{t-1}]),  z_t = [s_t, H_{t-1}] → decoders,  H_t = GRU(H_{t-1}, s_t)
 
-Loss (``loss``): L2 RGB + CE BEV (the decoder's) + L1 action + balanced KL(q ‖ p) with
-free nats; every term is a mean over batch and time (a sum over time divided by T).
+Loss (``loss``): L2 RGB + CE BEV (the decoder's) + L1 action + balanced KL(q ‖ p)
+(MILE's α = 0.75 on the prior's side; free nats on the posterior's side only); every
+term is a mean over batch and time (a sum over time divided by T).
 
 Deployment (``act``): encoder → history → posterior → policy; the prior is not run.
 Imagination (``imagine``): prior rollouts under given actions or the policy.
@@ -40,14 +41,17 @@ class LossConfig:
     kl_weight: float = 1.0
     kl_dyn: float = 0.75  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
     kl_rep: float = 0.25  # weight of KL(q ‖ sg(p)): regularises the posterior
-    free_nats: float = 1.0  # per-step KL below this is not penalised
+    free_nats: float = 1.0  # the posterior's KL(q ‖ sg(p)) below this per step is not penalised
+    # The same floor on the dynamics term would cut the KL's gradient to the prior — and through
+    # a_{t-1} to the policy, the paper's recovery signal — whenever KL < free nats; so it is 0.
+    free_nats_dyn: float = 0.0
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
     # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
     decode_frames: int | None = None
 
     def __post_init__(self) -> None:
-        if self.free_nats < 0:
-            raise ValueError(f"loss.free_nats must be >= 0, got {self.free_nats}")
+        if self.free_nats < 0 or self.free_nats_dyn < 0:
+            raise ValueError(f"loss.free_nats/free_nats_dyn must be >= 0, got {self.free_nats}/{self.free_nats_dyn}")
         if self.decode_frames is not None and self.decode_frames < 1:
             raise ValueError(f"loss.decode_frames must be >= 1 or None, got {self.decode_frames}")
 
@@ -230,8 +234,7 @@ class WorldModel(nn.Module):
             q, p = rollout.posterior, rollout.prior
             kl_dyn = gaussian_kl(q.detach(), p)  # (B, T)
             kl_rep = gaussian_kl(q, p.detach())  # (B, T)
-            free = lc.free_nats
-            kl = lc.kl_dyn * kl_dyn.clamp(min=free).mean() + lc.kl_rep * kl_rep.clamp(min=free).mean()
+            kl = lc.kl_dyn * kl_dyn.clamp(min=lc.free_nats_dyn).mean() + lc.kl_rep * kl_rep.clamp(min=lc.free_nats).mean()
             terms["kl"] = lc.kl_weight * kl
             terms["kl_raw"] = kl_dyn.mean().detach()  # the unclipped KL, for logging
             total = total + terms["kl"]

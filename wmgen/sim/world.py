@@ -224,6 +224,27 @@ class DrivingWorld:
         heading_error = _wrap(-(ego.heading - lane.heading_at(s)))
         return float(-r), float(heading_error), float(lane.width_at(s))
 
+    def lead_gap_and_ttc(self, corridor_m: float = 2.0, range_m: float = 100.0) -> tuple[float, float]:
+        """(bumper gap [m], time to collision [s]) to the nearest vehicle ahead within ±corridor_m
+        of the ego's heading line; (inf, inf) if none, ttc inf when not closing in."""
+        ego = self.ego
+        c, s = math.cos(ego.heading), math.sin(ego.heading)
+        v_ego = ego.speed
+        best_gap, best_ttc = math.inf, math.inf
+        for v in self.road.vehicles:
+            if v is ego:
+                continue
+            dx, dy = v.position[0] - ego.position[0], v.position[1] - ego.position[1]
+            x, y = c * dx + s * dy, -s * dx + c * dy  # in the ego's heading frame (highway-env)
+            if x <= 0 or x > range_m or abs(y) > corridor_m:
+                continue
+            gap = x - 0.5 * (ego.LENGTH + v.LENGTH)
+            if gap < best_gap:
+                closing = v_ego - v.speed * math.cos(v.heading - ego.heading)
+                best_gap = max(gap, 0.0)
+                best_ttc = best_gap / closing if closing > 1e-3 else math.inf
+        return best_gap, best_ttc
+
     # ------------------------------------------------------------------ route
     def route_polyline(self, ahead_m: float = 60.0) -> np.ndarray:
         """(M, 2) W-frame centre line of the planned lanes, from the ego's projection onwards."""
