@@ -126,6 +126,36 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from wmgen.eval.runner import EvalConfig, run_eval
+    from wmgen.eval.table import comparison_table
+
+    if args.checkpoint is None and not args.expert:
+        raise UserError("give --checkpoint RUN (a trained run or step folder) or --expert")
+    cfg = EvalConfig(
+        checkpoint=None if args.expert else args.checkpoint, out=args.out, expert=args.expert,
+        scenarios=tuple(args.scenarios), seeds=args.seeds, episodes=args.episodes, steps=args.steps,
+        appearance=args.appearance, disturb=args.disturb, workers=args.workers, progress=not args.quiet,
+    )
+    if args.checkpoint is not None and args.expert:
+        raise UserError("--checkpoint and --expert exclude each other")
+    result = run_eval(cfg)
+    print(comparison_table([result]))
+    print(f"wrote {args.out} ({len(result['drives'])} drives in {result['wall_s']:.0f} s)")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from wmgen.eval.table import comparison_table, load_results
+
+    results = [load_results(p) for p in args.results]
+    names = args.names.split(",") if args.names else None
+    if names and len(names) != len(results):
+        raise UserError(f"--names has {len(names)} entries for {len(results)} results files")
+    print(comparison_table(results, names))
+    return 0
+
+
 def cmd_decoders(args: argparse.Namespace) -> int:
     from wmgen.decoders.registry import DECODERS, decoder_module
 
@@ -227,6 +257,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="log reconstructions at each checkpoint")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("eval", cmd_eval, "Drive a checkpoint's policy (or the expert) closed-loop in highway-env and measure it.")
+    p.add_argument("--checkpoint", default=None, help="run directory or step_* folder written by `wmgen train`")
+    p.add_argument("--expert", action="store_true", help="evaluate the privileged expert instead")
+    p.add_argument("--scenarios", type=_csv, default=["highway", "merge", "roundabout", "racetrack"])
+    p.add_argument("--seeds", type=int, default=3, help="seed groups; metrics are mean ± std over them (default 3)")
+    p.add_argument("--episodes", type=int, default=4, help="drives per scenario and seed group (default 4)")
+    p.add_argument("--steps", type=int, default=300, help="frames per drive at 10 Hz (default 300 = 30 s)")
+    p.add_argument("--appearance", default="train", help="train, heldout, or one appearance name")
+    p.add_argument("--disturb", default="", metavar="SPEC", help="steering pushes, e.g. '30@100:3,-30@200:3'")
+    p.add_argument("--workers", type=int, default=2, help="parallel drive processes (0 = in this process)")
+    p.add_argument("--out", required=True, help="results.json to write")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("compare", cmd_compare, "Print results files side by side (a table like the paper's Table II).")
+    p.add_argument("results", nargs="+", help="results.json files written by `wmgen eval`")
+    p.add_argument("--names", default=None, help="comma-separated column names (default: from the agents)")
 
     p = add("decoders", cmd_decoders, "List the registered decoders and whether their dependencies are installed.")
     p.add_argument("--json", action="store_true", help="machine-readable output")

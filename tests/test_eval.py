@@ -1,0 +1,117 @@
+"""Closed-loop evaluation: metric functions on hand-made trajectories, the runner end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from wmgen.eval import metrics as M
+
+
+def straight_route(length=100.0):
+    return np.stack([np.linspace(0, length, 101), np.zeros(101)], axis=1)
+
+
+def test_crash_at_half_the_route_gives_half_completion_and_collision_penalty():
+    positions = np.stack([np.linspace(0, 50, 26), np.full(26, 0.3)], axis=1)  # stops at 50 m of 100
+    completion = M.route_completion(positions, straight_route(), route_length=100.0)
+    penalty = M.infraction_penalty(["collision"])
+    assert completion == pytest.approx(0.5)
+    assert penalty == pytest.approx(0.60)
+    assert completion * penalty == pytest.approx(0.30)
+    assert M.infraction_penalty(["collision", "off_road"]) == pytest.approx(0.60 * 0.65)
+    with pytest.raises(ValueError, match="unknown infraction"):
+        M.infraction_penalty(["speeding"])
+
+
+def test_completion_uses_the_furthest_point_and_caps_at_one():
+    back_and_forth = np.array([[0, 0], [40, 0], [20, 0]], dtype=float)
+    assert M.route_completion(back_and_forth, straight_route(), 100.0) == pytest.approx(0.4)
+    assert M.route_completion(np.array([[150.0, 0.0]]), straight_route(200), 100.0) == 1.0
+
+
+def test_projection_onto_a_bent_route():
+    route = np.array([[0, 0], [10, 0], [10, 10]], dtype=float)
+    s, d = M.project_onto_polyline(np.array([[10.5, 5.0], [5.0, -1.0]]), route)
+    assert s == pytest.approx([15.0, 5.0]) and d == pytest.approx([0.5, 1.0])
+
+
+def test_jerk_and_blocked():
+    assert M.mean_abs_jerk(np.full(10, 20.0)) == 0.0
+    v = np.array([0.0, 0.0, 1.0, 1.0])  # +1 m/s in 0.1 s then constant
+    assert M.mean_abs_jerk(v) == pytest.approx(100.0 * np.abs(np.diff(v, 2)).mean())
+    stopped = np.zeros(150)
+    assert M.blocked_frame(stopped, np.full(150, math.inf)) == 99  # 10 s at 10 Hz
+    assert M.blocked_frame(stopped, np.full(150, 5.0)) is None  # a car just ahead: queueing, not blocked
+
+
+def test_recovery_definition():
+    n = 80
+    lateral = np.concatenate([np.zeros(10), np.linspace(0, 2, 5), np.linspace(2, 0, 20), np.zeros(45)])
+    heading = np.zeros(n)
+    ok = M.recovery(10, 13, lateral, heading, np.zeros(n, bool), np.ones(n, bool), np.abs(lateral))
+    assert ok["recovered"] and ok["peak_deviation_m"] == pytest.approx(2.0)
+    assert ok["time_to_recover_s"] == pytest.approx(0.1 * ok["steps_to_recover"])
+    crashed = np.zeros(n, bool)
+    crashed[40] = True
+    assert not M.recovery(10, 13, lateral, heading, crashed, np.ones(n, bool), lateral)["recovered"]
+    on_road = np.ones(n, bool)
+    on_road[12] = False  # inside the 1 s grace after the push: forgiven
+    assert M.recovery(10, 13, lateral, heading, np.zeros(n, bool), on_road, lateral)["recovered"]
+    on_road[30] = False
+    assert not M.recovery(10, 13, lateral, heading, np.zeros(n, bool), on_road, lateral)["recovered"]
+
+
+def test_aggregate_mean_std():
+    a = M.aggregate([0.2, 0.4, None])
+    assert a["mean"] == pytest.approx(0.3) and a["std"] == pytest.approx(0.1) and a["n"] == 2
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tiny_dataset, tmp_path_factory):
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    run = tmp_path_factory.mktemp("eval_ckpt") / "run"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny", steps=2, batch_size=1, window=4,
+                      progress=False))
+    return run
+
+
+def test_eval_of_tiny_checkpoint_writes_valid_results(tiny_checkpoint, tmp_path):
+    from wmgen.eval.runner import EvalConfig, run_eval
+    from wmgen.eval.table import comparison_table, load_results
+
+    out = tmp_path / "results.json"
+    run_eval(EvalConfig(checkpoint=str(tiny_checkpoint), out=str(out), scenarios=("highway",), seeds=1,
+                        episodes=1, steps=12, disturb="30@2:3", workers=0, progress=False))
+    data = load_results(out)
+    (drive,) = data["drives"]
+    assert drive["frames"] >= 1 and 0.0 <= drive["route_completion"] <= 1.0
+    assert drive["driving_score"] == pytest.approx(drive["route_completion"] * drive["infraction_penalty"])
+    assert len(drive["pushes"]) == 1 and drive["latency_ms"] > 0
+    assert data["agent"]["kind"] == "wm" and "driving_score" in data["summary"]
+    assert "World model" in comparison_table([data])
+
+
+def test_bad_arguments_give_named_errors(tmp_path):
+    from wmgen.cli import main
+    from wmgen.eval.runner import EvalConfig, run_eval
+
+    with pytest.raises(ValueError, match="unknown scenario 'moon'"):
+        run_eval(EvalConfig(checkpoint=None, expert=True, out=str(tmp_path / "r.json"), scenarios=("moon",)))
+    with pytest.raises(ValueError, match="either --checkpoint"):
+        EvalConfig(checkpoint=None, out="x")
+    assert main(["eval", "--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "r.json")]) == 2
+    other = tmp_path / "other" / "step_000001"
+    other.mkdir(parents=True)
+    (other / "config.json").write_text(json.dumps({"format": 99, "model": {}}))
+    (other / "model.safetensors").write_bytes(b"")
+    from wmgen.training.checkpoint import CheckpointError, load_model
+
+    with pytest.raises(CheckpointError, match="format 99"):
+        load_model(other)
+    assert main(["compare", str(tmp_path / "missing.json")]) == 2

@@ -1,0 +1,1 @@
+"""Closed-loop evaluation in highway-env: metrics, agents, the runner, result tables."""

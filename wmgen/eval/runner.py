@@ -1,0 +1,295 @@
+"""Closed-loop evaluation: drive an agent in highway-env, measure, aggregate over seeds.
+
+Drives are planned deterministically: seed group g (``--seeds``), scenario, episode i
+→ simulator seed ``EVAL_SEED_BASE + 10_000·g + 100·scenario_index + i``. Training data
+uses seeds ``seed·100003 + i`` for small seeds, far below EVAL_SEED_BASE, so evaluation
+seeds are always held out. Appearances cycle through the training or held-out set.
+
+Each drive: the agent acts from the world (expert) or from rendered sensors (model),
+an optional disturbance schedule overrides the steering, and the drive ends at a
+crash, leaving the road, being blocked, reaching the destination, or after ``steps``.
+Leaving the road within ``RECOVER_GRACE`` frames of a push's start is forgiven (the
+push, not the driver, put the car there) unless the car is still off the road after.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from wmgen.eval import metrics as M
+
+EVAL_SEED_BASE = 50_000_000
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    checkpoint: str | None  # None with expert=True
+    out: str  # results.json path
+    expert: bool = False
+    scenarios: tuple[str, ...] = ("highway", "merge", "roundabout", "racetrack")
+    seeds: int = 3  # seed groups (mean ± std is over these)
+    episodes: int = 4  # drives per scenario and seed group
+    steps: int = 300  # 30 s at 10 Hz
+    appearance: str = "train"  # "train" | "heldout" | an appearance name
+    disturb: str = ""  # wmgen.sim.disturbance spec applied to every drive
+    workers: int = 2
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.expert == (self.checkpoint is not None):
+            raise ValueError("give either --checkpoint RUN or --expert (not both, not neither)")
+        for name in ("seeds", "episodes", "steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"eval.{name} must be >= 1, got {getattr(self, name)}")
+
+
+def _appearances(choice: str) -> tuple[str, ...]:
+    from wmgen.sim.appearance import HELDOUT_APPEARANCES, TRAIN_APPEARANCES, get_appearance
+
+    if choice == "train":
+        return tuple(TRAIN_APPEARANCES)
+    if choice == "heldout":
+        return tuple(HELDOUT_APPEARANCES)
+    get_appearance(choice)
+    return (choice,)
+
+
+def plan_drives(cfg: EvalConfig) -> list[dict]:
+    apps = _appearances(cfg.appearance)
+    plan = []
+    for g in range(cfg.seeds):
+        for k, sc in enumerate(cfg.scenarios):
+            for i in range(cfg.episodes):
+                plan.append({"group": g, "scenario": sc, "seed": EVAL_SEED_BASE + 10_000 * g + 100 * k + i,
+                             "appearance": apps[(g * cfg.episodes + i) % len(apps)]})
+    return plan
+
+
+def run_drive(agent, entry: dict, steps: int, disturb: str, sensors=None) -> dict:
+    """One closed-loop drive; returns every per-drive number (JSON-able)."""
+    from wmgen.sim.disturbance import DisturbanceSchedule, parse_disturbances
+    from wmgen.sim.world import DrivingWorld
+
+    world = DrivingWorld(entry["scenario"], entry["seed"])
+    world.reset()
+    agent.reset(world)
+    suite = None
+    if agent.needs_sensors:
+        from wmgen.sim.sensors import SensorSuite
+
+        suite = SensorSuite(sensors)
+    rng = np.random.default_rng([entry["seed"], 0x5E15])
+    schedule = DisturbanceSchedule(parse_disturbances(disturb))
+    duration = steps * M.DT
+    to_go = world.remaining_route_m()
+    route_len = M.ROUTE_PACE * world.spec.target_speed * duration
+    if to_go is not None:
+        route_len = min(route_len, to_go)
+    route = world.route_polyline(ahead_m=route_len + 50.0)
+
+    pos, speed, lateral, heading, crashed, on_road, gaps, ttcs, rewards, actions = ([] for _ in range(10))
+    push_paths: dict[int, np.ndarray] = {}
+    infractions: list[str] = []
+    end_reason = "steps"
+    latencies = []
+    for t in range(steps):
+        scene = world.scene_state() if suite is not None else None
+        obs = None
+        if suite is not None:
+            obs = suite.render(scene, entry["appearance"], rng)
+            obs["intrinsics"], obs["extrinsics"] = suite.intrinsics, suite.extrinsics
+        t0 = time.perf_counter()
+        wanted = agent.act(world, scene, obs)
+        latencies.append(time.perf_counter() - t0)
+        applied, active = schedule.apply(t, wanted)
+        if active and schedule.active(t).start == t:
+            push_paths[t] = world.route_polyline(ahead_m=300.0)  # longer than the recovery window drives
+        agent.applied(applied)
+        r = world.step(applied)
+        lat, head, _ = world.lane_frame()
+        gap, ttc = world.lead_gap_and_ttc()
+        pos.append(world.ego_pose[:2].copy())
+        speed.append(r.speed)
+        lateral.append(lat)
+        heading.append(head)
+        crashed.append(r.crashed)
+        on_road.append(r.on_road)
+        gaps.append(gap)
+        ttcs.append(ttc)
+        rewards.append(r.reward)
+        actions.append(applied)
+        if r.crashed:
+            infractions.append("collision")
+            end_reason = "collision"
+            break
+        # the push itself may carry the car over the road edge: that only counts once the
+        # agent has had RECOVER_GRACE frames to react (the same rule as the recovery metric)
+        in_grace = any(d.start <= t < d.start + M.RECOVER_GRACE for d in schedule.disturbances)
+        if not r.on_road and not in_grace:
+            infractions.append("off_road")
+            end_reason = "off_road"
+            break
+        if M.blocked_frame(np.asarray(speed), np.asarray(gaps)) is not None:
+            infractions.append("blocked")
+            end_reason = "blocked"
+            break
+        if to_go is not None and r.terminated:
+            end_reason = "destination"
+            break
+    world.close()
+
+    pos_a = np.asarray(pos)
+    completion = M.route_completion(pos_a, route, route_len)
+    penalty = M.infraction_penalty(infractions)
+    pushes = []
+    for d in schedule.disturbances:
+        if d.start >= len(pos):
+            continue
+        path = push_paths.get(d.start, route)
+        _, dev = M.project_onto_polyline(pos_a, path) if len(path) > 1 else (None, np.zeros(len(pos)))
+        pushes.append({**M.recovery(d.start, d.end, np.asarray(lateral), np.asarray(heading),
+                                    np.asarray(crashed), np.asarray(on_road), dev),
+                       "angle_deg": d.angle_deg})
+    finite_ttc = [x for x in ttcs if math.isfinite(x)]
+    return {
+        **entry,
+        "frames": len(pos),
+        "end": end_reason,
+        "route_length_m": route_len,
+        "route_completion": completion,
+        "infractions": infractions,
+        "infraction_penalty": penalty,
+        "driving_score": completion * penalty,
+        "crashed": "collision" in infractions,
+        "off_road": "off_road" in infractions,
+        "completed_without_crash": completion >= 0.99 and not infractions,
+        "mean_speed": float(np.mean(speed)) if speed else 0.0,
+        "jerk": M.mean_abs_jerk(np.asarray(speed)),
+        "min_ttc_s": min(finite_ttc) if finite_ttc else None,
+        "reward": float(np.sum(rewards)),
+        "latency_ms": 1e3 * float(np.median(latencies)) if latencies else None,
+        "pushes": pushes,
+    }
+
+
+# ----------------------------------------------------------------------------- workers
+
+_AGENT = None
+_SENSORS = None
+
+
+def _init_worker(checkpoint: str | None) -> None:
+    global _AGENT, _SENSORS
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    from wmgen.eval.agents import ExpertAgent, ModelAgent
+
+    if checkpoint is None:
+        _AGENT = ExpertAgent()
+    else:
+        _AGENT = ModelAgent(checkpoint)
+        _SENSORS = _AGENT.sensors
+
+
+def _run(args: tuple[dict, int, str]) -> dict:
+    entry, steps, disturb = args
+    return run_drive(_AGENT, entry, steps, disturb, _SENSORS)
+
+
+# ----------------------------------------------------------------------------- aggregate
+
+SUMMARY_METRICS = ("driving_score", "route_completion", "infraction_penalty", "crashed", "off_road",
+                   "completed_without_crash", "mean_speed", "jerk", "min_ttc_s", "reward", "latency_ms")
+
+
+def summarise(drives: list[dict], groups: int) -> dict:
+    """Per metric: mean over each seed group's drives, then mean ± std over the groups."""
+    out = {}
+    keys = list(SUMMARY_METRICS) + ["recovery_rate", "time_to_recover_s", "peak_deviation_m"]
+    per_group: dict[str, list[float]] = {k: [] for k in keys}
+    for g in range(groups):
+        ds = [d for d in drives if d["group"] == g]
+        if not ds:
+            continue
+        for k in SUMMARY_METRICS:
+            vals = [float(d[k]) for d in ds if d[k] is not None]
+            per_group[k].append(float(np.mean(vals)) if vals else None)
+        pushes = [p for d in ds for p in d["pushes"]]
+        if pushes:
+            per_group["recovery_rate"].append(float(np.mean([p["recovered"] for p in pushes])))
+            ttr = [p["time_to_recover_s"] for p in pushes if p["time_to_recover_s"] is not None]
+            per_group["time_to_recover_s"].append(float(np.mean(ttr)) if ttr else None)
+            per_group["peak_deviation_m"].append(float(np.mean([p["peak_deviation_m"] for p in pushes])))
+    for k, vals in per_group.items():
+        if vals:
+            out[k] = M.aggregate(vals)
+    return out
+
+
+def run_eval(cfg: EvalConfig) -> dict:
+    from wmgen.sim.disturbance import parse_disturbances
+    from wmgen.sim.scenarios import get_scenario
+
+    for sc in cfg.scenarios:
+        get_scenario(sc)
+    parse_disturbances(cfg.disturb)
+    agent_info: dict = {"kind": "expert"}
+    if cfg.checkpoint is not None:
+        from wmgen.training.checkpoint import load_model
+
+        _, meta = load_model(cfg.checkpoint)  # fails early, with a named error, on a bad checkpoint
+        agent_info = {"kind": meta["config"]["mode"], "checkpoint": meta["path"], "provenance": meta["provenance"]}
+    plan = plan_drives(cfg)
+    t0 = time.perf_counter()
+    tasks = [(e, cfg.steps, cfg.disturb) for e in plan]
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc=f"eval {agent_info['kind']}", unit="drive", dynamic_ncols=True)
+    drives = []
+    if cfg.workers <= 0:
+        _init_worker(cfg.checkpoint)
+        for task in tasks:
+            drives.append(_run(task))
+            if bar is not None:
+                bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                 initargs=(cfg.checkpoint,)) as pool:
+            for d in pool.map(_run, tasks):
+                drives.append(d)
+                if bar is not None:
+                    bar.update(1)
+    if bar is not None:
+        bar.close()
+    result = {
+        "format": "wmgen-eval-v1",
+        "config": asdict(cfg),
+        "agent": agent_info,
+        "wall_s": time.perf_counter() - t0,
+        "summary": summarise(drives, cfg.seeds),
+        "per_scenario": {sc: summarise([d for d in drives if d["scenario"] == sc], cfg.seeds)
+                         for sc in cfg.scenarios},
+        "drives": drives,
+    }
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, default=float))
+    os.replace(tmp, out)
+    return result
