@@ -82,7 +82,7 @@ def time_collect(workers: int, preset: str, episodes: int, steps: int) -> dict:
         t0 = time.perf_counter()
         manifest = collect(cfg, progress=False)
         wall = time.perf_counter() - t0
-        frames = sum(int(s["frames"]) for s in manifest["shards"])
+        frames = sum(int(d["frames"]) for s in manifest.shards.values() for d in s["drives"])
         return {"workers": workers, "wall_s": wall, "frames": frames, "frames_per_s": frames / wall}
     finally:
         shutil.rmtree(out.parent, ignore_errors=True)

@@ -135,13 +135,15 @@ def test_bad_action_and_no_reset():
 def test_route_polyline_starts_at_ego_and_goes_ahead(name):
     w = _world(name, seed=2)
     route = w.route_polyline(ahead_m=40.0)
-    assert route.ndim == 2 and route.shape[1] == 2 and len(route) >= 10
+    assert route.ndim == 2 and route.shape[1] == 2 and len(route) >= 2
     x, y, yaw = w.ego_pose
     assert np.linalg.norm(route[0] - [x, y]) < 2.5  # from (the projection of) the ego
     seg = np.linalg.norm(np.diff(route, axis=0), axis=1)
     assert seg.sum() == pytest.approx(40.0, rel=0.1)  # about ahead_m of road
-    assert seg.max() < 1.5  # densely sampled
-    ahead = (route[5] - route[0]) @ np.array([math.cos(yaw), math.sin(yaw)])
+    # straight pieces are exact with their two ends; curves are sampled about every metre
+    turn = np.abs(np.diff(np.unwrap(np.arctan2(*np.diff(route, axis=0).T[::-1]))))
+    assert np.all((seg[1:] < 1.5) | (turn < 1e-6) | (seg[:-1] < 1.5)) if len(seg) > 1 else True
+    ahead = (route[-1] - route[0]) @ np.array([math.cos(yaw), math.sin(yaw)])
     assert ahead > 3.0  # and it leads forward
 
 

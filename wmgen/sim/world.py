@@ -25,6 +25,7 @@ import numpy as np
 
 import highway_env  # noqa: F401  (registers the environments with gymnasium)
 import gymnasium as gym
+from highway_env.road.lane import StraightLane
 from highway_env.vehicle.behavior import IDMVehicle
 
 from wmgen.sim.scenarios import ScenarioSpec, get_scenario
@@ -112,6 +113,7 @@ class DrivingWorld:
         self._road_geometry: RoadGeometry | None = None
         self._route: list[tuple] = []
         self._vehicle_ids: dict[int, tuple[object, int]] = {}
+        self._lane_samples: dict[int, tuple] = {}
         self.steps = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -123,6 +125,7 @@ class DrivingWorld:
         self.steps = 0
         self._road_geometry = None
         self._vehicle_ids = {}
+        self._lane_samples = {}
         self._route = self._plan_route(self.ego.lane_index)
 
     def close(self) -> None:
@@ -248,8 +251,8 @@ class DrivingWorld:
     # ------------------------------------------------------------------ route
     def route_polyline(self, ahead_m: float = 60.0) -> np.ndarray:
         """(M, 2) W-frame centre line of the planned lanes, from the ego's projection onwards."""
-        pts = [p for lane, s0, s1 in self.route_lanes(ahead_m) for p in _sample_lane(lane, s0, s1)]
-        xy = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        parts = [self._lane_points(lane, s0, s1) for lane, s0, s1 in self.route_lanes(ahead_m)]
+        xy = np.concatenate(parts, axis=0) if parts else np.zeros((0, 2))
         xy[:, 1] *= -1.0  # highway-env -> W
         return xy
 
@@ -328,6 +331,24 @@ class DrivingWorld:
         self._route = self._plan_route(current)
 
     # ------------------------------------------------------------------ helpers
+    def _lane_points(self, lane, s0: float, s1: float) -> np.ndarray:
+        """(K, 2) highway-env-frame centre-line points of ``lane`` from s0 to s1, ~1 m apart.
+
+        Each lane is sampled once per drive (lanes are static) and sliced per call; only
+        the two end points are computed anew, so the route costs microseconds per frame.
+        """
+        if s1 <= s0 or isinstance(lane, StraightLane):  # a straight lane is exact with its ends
+            return np.asarray([lane.position(s0, 0.0), lane.position(max(s0, s1), 0.0)], dtype=np.float64)
+        key = id(lane)
+        if key not in self._lane_samples:
+            ss = np.linspace(0.0, lane.length, max(2, int(math.ceil(lane.length / _ROUTE_STEP_M)) + 1))
+            self._lane_samples[key] = (lane, ss, np.array([lane.position(v, 0.0) for v in ss]))
+        _, ss, pts = self._lane_samples[key]
+        if s1 <= s0:
+            return np.asarray([lane.position(s0, 0.0)], dtype=np.float64)
+        inner = (ss > s0) & (ss < s1)
+        return np.concatenate([[lane.position(s0, 0.0)], pts[inner], [lane.position(s1, 0.0)]])
+
     def _vehicle_id(self, v) -> int:
         key = id(v)
         if key not in self._vehicle_ids:  # keep a reference so that id() is never reused
@@ -337,11 +358,3 @@ class DrivingWorld:
     def _require_reset(self) -> None:
         if self.env is None:
             raise RuntimeError("DrivingWorld: call reset() first")
-
-
-def _sample_lane(lane, s0: float, s1: float) -> list[np.ndarray]:
-    """Centre-line points of ``lane`` from s0 to s1 (highway-env frame)."""
-    if s1 <= s0:
-        return [lane.position(s0, 0.0)]
-    n = max(2, int(math.ceil((s1 - s0) / _ROUTE_STEP_M)) + 1)
-    return [lane.position(s, 0.0) for s in np.linspace(s0, s1, n)]
