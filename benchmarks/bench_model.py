@@ -138,7 +138,9 @@ def measure_ddp(steps: int) -> dict:
         cmd = prefix + common + ["--out", str(tmp / name.replace(" ", "_"))]
         cmd[cmd.index("--batch-size") + 1] = batch  # 8 episodes per step in both
         env_run = {**env, "OMP_NUM_THREADS": "2" if name == "1 process" else "1"}
-        subprocess.run(cmd, capture_output=True, text=True, check=True, env=env_run)
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env_run)
+        if out.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
         summary = json.loads((tmp / name.replace(" ", "_") / "train_summary.json").read_text())
         rows[name] = summary["episodes_per_s"]
     return rows

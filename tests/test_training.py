@@ -87,3 +87,14 @@ def test_bc_mode_trains(tiny_dataset, tmp_path):
 def test_load_model_errors_name_the_problem(tmp_path):
     with pytest.raises(CheckpointError, match="not a wmgen checkpoint"):
         load_model(tmp_path)
+
+
+def test_one_cycle_schedule_shape():
+    from wmgen.training.loop import one_cycle
+
+    f = one_cycle(100, 0.1)
+    values = [f(k) for k in range(101)]
+    assert values[0] == pytest.approx(1 / 25) and max(values) == pytest.approx(1.0) and values.index(1.0) == 10
+    assert values[-1] == pytest.approx(1e-4) and all(a >= b for a, b in zip(values[10:], values[11:]))
+    for total in (1, 2, 3, 10):  # short runs must not divide by zero
+        assert all(0 < one_cycle(total, 0.1)(k) <= 1 for k in range(total + 1))

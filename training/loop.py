@@ -50,6 +50,21 @@ class StepSampler(torch.utils.data.Sampler):
         return self.steps - self.start
 
 
+def one_cycle(total: int, pct_start: float, start: float = 1 / 25, final: float = 1e-4):
+    """The 1cycle schedule (Smith 2018) as a multiplier of the peak rate: linear warm-up from
+    ``start`` over ``pct_start`` of the steps, then cosine annealing to ``final``.
+    (torch's OneCycleLR divides by zero when the warm-up is exactly one step.)"""
+    warm = max(1, round(pct_start * total))
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return start + (1.0 - start) * step / warm
+        progress = min(1.0, (step - warm) / max(1, total - warm))
+        return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor
+
+
 def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -123,9 +138,7 @@ def train(cfg: TrainConfig) -> dict:
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
         lr=cfg.lr, betas=(0.9, 0.99),
     )
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=cfg.pct_start,
-    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, one_cycle(cfg.steps, cfg.pct_start))
     if ckpt is not None:
         from safetensors.torch import load_file
 
