@@ -16,7 +16,6 @@ frames/s end to end (drive + sensors + HDF5 write); target speed-up >= 1.8x.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import shutil
@@ -28,6 +27,8 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+
+from wmgen.fileio import atomic_write_json  # noqa: E402
 
 
 def time_frames(scenario: str, preset: str, frames: int, seed: int = 7) -> dict:
@@ -121,9 +122,7 @@ def main() -> None:
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    atomic_write_json(out, result)
     print(f"wrote {out}")
 
 

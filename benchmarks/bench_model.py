@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from wmgen.fileio import atomic_write_json
 from wmgen.model.presets import MODEL_PRESETS
 from wmgen.model.world_model import WorldModel
 from wmgen.sim.config import CameraConfig
@@ -180,9 +181,7 @@ def main() -> None:
               f"{r['cuda_max_memory_gb']:.1f} GB")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    atomic_write_json(out, result)
     print(f"wrote {out}")
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from wmgen.decoders.base import Decoder, DecoderSpec
+from wmgen.fileio import atomic_write_json
 
 
 @dataclass(frozen=True)
@@ -92,9 +93,7 @@ def save_decoder(decoder: Decoder, path: str | os.PathLike) -> Path:
     tmp = path / "decoder.safetensors.tmp"
     save_file(tensors, str(tmp))
     os.replace(tmp, path / "decoder.safetensors")
-    tmp = path / "decoder.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=2))
-    os.replace(tmp, path / "decoder.json")
+    atomic_write_json(path / "decoder.json", meta)
     return path
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from wmgen.decoders.stylegan.config import StyleGANConfig
 from wmgen.model.encoder import EncoderConfig
 from wmgen.model.policy import PolicyConfig
 from wmgen.model.rssm import DreamerGRU, Gaussian, RSSMConfig, gaussian_kl

@@ -20,7 +20,6 @@ checkpoint intact and pointed to. ``RUN/step_*`` folders are also what
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -34,6 +33,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from wmgen.errors import WmgenError
+from wmgen.fileio import atomic_write_json, file_sha256
 from wmgen.model.world_model import WorldModel, WorldModelConfig
 
 CHECKPOINT_FORMAT = 1
@@ -43,10 +43,7 @@ class CheckpointError(WmgenError, ValueError):
     """A checkpoint folder is missing, incomplete or from an incompatible version."""
 
 
-def write_json_atomic(path: Path, data) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
+write_json_atomic = atomic_write_json
 
 
 def git_commit() -> str:
@@ -58,14 +55,6 @@ def git_commit() -> str:
         return out.stdout.strip() if out.returncode == 0 else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def provenance(data_dir: str | None) -> dict:

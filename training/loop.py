@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np

@@ -33,7 +33,6 @@ compress to different bytes (measured: same arrays, different shard checksums).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from contextlib import contextmanager
@@ -43,6 +42,7 @@ from typing import Iterable, Iterator, Mapping
 import h5py
 import numpy as np
 
+from wmgen.fileio import file_sha256, fsync_path  # noqa: F401  (file_sha256 is part of this module's API)
 from wmgen.sim.config import BEV_CLASSES, SensorConfig
 from wmgen.sim.drive import ARRAY_FIELDS, DriveRecord
 
@@ -85,20 +85,7 @@ def _sensor_dict(sensors: SensorConfig | Mapping | None) -> dict | None:
     return json.loads(json.dumps(sensors.to_dict()))  # tuples -> lists, as stored
 
 
-def file_sha256(path: str | os.PathLike, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+_fsync_path = fsync_path
 
 
 def _bev_counts(bev: np.ndarray) -> np.ndarray:

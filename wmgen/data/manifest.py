@@ -20,22 +20,12 @@ from wmgen.data.format import (
     FORMAT_VERSION,
     MANIFEST_NAME,
     DatasetError,
-    _fsync_path,
     _wmgen_version,
 )
 from wmgen.sim.config import BEV_CLASSES
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` via a per-process temp file, fsync and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_path(path.parent)
+from wmgen.fileio import atomic_write_text  # noqa: E402  (re-exported: wmgen.data.atomic_write_text)
 
 
 def _dump_manifest(d: dict) -> str:

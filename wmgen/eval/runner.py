@@ -14,17 +14,17 @@ push, not the driver, put the car there) unless the car is still off the road af
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from wmgen.eval import metrics as M
+from wmgen.fileio import atomic_write_json
 
 EVAL_SEED_BASE = 50_000_000
 
@@ -289,7 +289,5 @@ def run_eval(cfg: EvalConfig) -> dict:
     }
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=float))
-    os.replace(tmp, out)
+    atomic_write_json(out, result)
     return result
