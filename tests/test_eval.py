@@ -43,9 +43,9 @@ def test_jerk_and_blocked():
     assert M.mean_abs_jerk(np.full(10, 20.0)) == 0.0
     v = np.array([0.0, 0.0, 1.0, 1.0])  # +1 m/s in 0.1 s then constant
     assert M.mean_abs_jerk(v) == pytest.approx(100.0 * np.abs(np.diff(v, 2)).mean())
-    stopped = np.zeros(150)
-    assert M.blocked_frame(stopped, np.full(150, math.inf)) == 99  # 10 s at 10 Hz
-    assert M.blocked_frame(stopped, np.full(150, 5.0)) is None  # a car just ahead: queueing, not blocked
+    stopped = np.zeros(250)
+    assert M.blocked_frame(stopped, np.full(250, math.inf)) == 199  # 20 s at 10 Hz
+    assert M.blocked_frame(stopped, np.full(250, 5.0)) is None  # a car just ahead: queueing, not blocked
 
 
 def test_recovery_definition():

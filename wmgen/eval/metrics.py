@@ -12,7 +12,8 @@ numbers, so they are tested on hand-made trajectories.
   the destination when that is shorter (roundabout, intersection).
 * **Infraction penalty** — the product of one factor per infraction: collision with a
   vehicle 0.60, leaving the road 0.65 (both as in CARLA), blocked 0.70 (stopped for
-  ``BLOCKED_S`` with no vehicle within ``BLOCKED_CLEAR_M`` ahead: a frozen policy).
+  ``BLOCKED_S`` with no vehicle within ``BLOCKED_CLEAR_M`` ahead or to the sides ahead:
+  a frozen policy, not one queueing or yielding).
   Each of these ends the drive.
 * **Driving score** = completion × penalty.
 * **Recovery** after a steering disturbance (the same definition as
@@ -30,7 +31,7 @@ import numpy as np
 
 PENALTY = {"collision": 0.60, "off_road": 0.65, "blocked": 0.70}
 ROUTE_PACE = 0.5  # share of the scenario's cruise speed a route is sized for
-BLOCKED_S = 10.0
+BLOCKED_S = 20.0
 BLOCKED_SPEED = 0.5  # m/s
 BLOCKED_CLEAR_M = 15.0
 RECOVER_WINDOW = 50  # frames (5 s at 10 Hz)

@@ -116,13 +116,14 @@ def run_drive(agent, entry: dict, steps: int, disturb: str, sensors=None) -> dic
         r = world.step(applied)
         lat, head, _ = world.lane_frame()
         gap, ttc = world.lead_gap_and_ttc()
+        clear = world.lead_gap_and_ttc(corridor_m=M.BLOCKED_CLEAR_M, range_m=2 * M.BLOCKED_CLEAR_M)[0]
         pos.append(world.ego_pose[:2].copy())
         speed.append(r.speed)
         lateral.append(lat)
         heading.append(head)
         crashed.append(r.crashed)
         on_road.append(r.on_road)
-        gaps.append(gap)
+        gaps.append(clear)
         ttcs.append(ttc)
         rewards.append(r.reward)
         actions.append(applied)
@@ -141,8 +142,8 @@ def run_drive(agent, entry: dict, steps: int, disturb: str, sensors=None) -> dic
             infractions.append("blocked")
             end_reason = "blocked"
             break
-        if to_go is not None and r.terminated:
-            end_reason = "destination"
+        if to_go is not None and (r.terminated or (r.speed < 1.0 and world.remaining_route_m() < 3.0)):
+            end_reason = "destination"  # arrived (and stopped at the end of the exit road)
             break
     world.close()
 
