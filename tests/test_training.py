@@ -98,3 +98,34 @@ def test_one_cycle_schedule_shape():
     assert values[-1] == pytest.approx(1e-4) and all(a >= b for a, b in zip(values[10:], values[11:]))
     for total in (1, 2, 3, 10):  # short runs must not divide by zero
         assert all(0 < one_cycle(total, 0.1)(k) <= 1 for k in range(total + 1))
+
+
+def test_kill_9_then_resume_matches_an_uninterrupted_run(tiny_dataset, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = ["--data", str(tiny_dataset), "--preset", "tiny", "--steps", "8", "--batch-size", "1",
+            "--window", "4", "--seed", "2", "--checkpoint-every", "2", "--quiet"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    full = tmp_path / "full"
+    subprocess.run([sys.executable, "-m", "wmgen.cli", "train", *args, "--out", str(full)], check=True, env=env,
+                   capture_output=True, timeout=300)
+    cut = tmp_path / "cut"
+    # kill -9 as soon as the first checkpoint (step 2) has landed
+    proc = subprocess.Popen([sys.executable, "-m", "wmgen.cli", "train", *args, "--out", str(cut)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while not (cut / "latest.json").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    subprocess.run([sys.executable, "-m", "wmgen.cli", "train", *args, "--out", str(cut), "--resume"], check=True,
+                   env=env, capture_output=True, timeout=300)
+    a = json.loads((full / "train_summary.json").read_text())
+    b = json.loads((cut / "train_summary.json").read_text())
+    assert b["steps"] == a["steps"] == 8
+    assert b["final"]["total"] == pytest.approx(a["final"]["total"], rel=1e-5)

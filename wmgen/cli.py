@@ -117,6 +117,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         data=args.data, out=args.out, preset=args.preset, mode=args.mode, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, window=args.window, seed=args.seed,
         loader_workers=args.loader_workers, device=args.device, amp=args.amp, resume=args.resume,
+        checkpoint_every=args.checkpoint_every,
         rerun=args.rerun, model_overrides=_overrides(args.set), progress=not args.quiet,
     )
     summary = train(cfg)
@@ -248,6 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None, help="peak 1cycle learning rate (default: preset's)")
     p.add_argument("--window", type=int, default=12, help="frames per episode (default: 12)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default: preset's)")
     p.add_argument("--loader-workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast on CUDA")

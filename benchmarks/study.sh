@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The covariate-shift study: expert vs behaviour cloning vs world model, closed loop in
+# highway-env, with and without steering disturbances, on training and held-out appearance,
+# plus a scenario no training drive saw (intersection). Writes results JSON + markdown tables.
+#
+#   benchmarks/study.sh [OUT_DIR]          (default: benchmarks/results/study)
+#
+# Shipped checkpoints: checkpoints/small-wm, checkpoints/small-bc (see checkpoints/README.md).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-benchmarks/results/study}
+WM=${WM:-checkpoints/small-wm}
+BC=${BC:-checkpoints/small-bc}
+PUSH="30@100:3,-30@200:3"   # 30° left at 10 s, 30° right at 20 s, each 3 frames (300 ms)
+COMMON="--seeds 3 --episodes 2 --steps 300 --workers 2 --quiet"
+W=.venv/bin/wmgen
+mkdir -p "$OUT"
+start=$(date +%s)
+$W eval --expert $COMMON --out "$OUT/expert-clean.json" > /dev/null
+$W eval --expert $COMMON --disturb "$PUSH" --out "$OUT/expert-push.json" > /dev/null
+$W eval --expert $COMMON --scenarios intersection --out "$OUT/expert-intersection.json" > /dev/null
+for m in bc wm; do
+  ck=$([ $m = wm ] && echo "$WM" || echo "$BC")
+  $W eval --checkpoint "$ck" $COMMON --out "$OUT/$m-clean.json" > /dev/null
+  $W eval --checkpoint "$ck" $COMMON --disturb "$PUSH" --out "$OUT/$m-push.json" > /dev/null
+  $W eval --checkpoint "$ck" $COMMON --appearance heldout --out "$OUT/$m-heldout.json" > /dev/null
+  $W eval --checkpoint "$ck" $COMMON --appearance heldout --disturb "$PUSH" --out "$OUT/$m-heldout-push.json" > /dev/null
+  $W eval --checkpoint "$ck" $COMMON --scenarios intersection --out "$OUT/$m-intersection.json" > /dev/null
+done
+{
+  echo "## Training appearance, no disturbance"; $W compare "$OUT"/{expert,bc,wm}-clean.json; echo
+  echo "## Training appearance, 30° pushes at 10 s (left) and 20 s (right)"; $W compare "$OUT"/{expert,bc,wm}-push.json; echo
+  echo "## Held-out appearance (night, dense fog), no disturbance"
+  echo "(the expert reads the simulator state, so its row is the training-appearance one)"
+  $W compare "$OUT/expert-clean.json" "$OUT/bc-heldout.json" "$OUT/wm-heldout.json"; echo
+  echo "## Held-out appearance, with pushes"; $W compare "$OUT/expert-push.json" "$OUT/bc-heldout-push.json" "$OUT/wm-heldout-push.json"; echo
+  echo "## Held-out scenario: intersection (no training drive saw one)"; $W compare "$OUT"/{expert,bc,wm}-intersection.json; echo
+  echo "Wall time: $(( $(date +%s) - start )) s on $(nproc) CPU cores."
+} > "$OUT/tables.md"
+cat "$OUT/tables.md"
