@@ -37,9 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-RECOVER_LATERAL_M = 0.5
-RECOVER_HEADING_DEG = 5.0
-GRACE_FRAMES = 10  # 1 s after the push before an off-road frame counts as a failed recovery
+from wmgen.eval.metrics import (  # noqa: E402  (one definition of "recovered" for every agent)
+    RECOVER_GRACE as GRACE_FRAMES,
+    RECOVER_HEADING_DEG,
+    RECOVER_LATERAL_M,
+    project_onto_polyline,
+)
 
 
 def _drive(scenario: str, seed: int, steps: int, disturbance_spec: str) -> dict:
@@ -79,11 +82,7 @@ def _distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     """Distance of each point (N, 2) to the polyline ``path`` (M, 2)."""
     if len(path) < 2:
         return np.linalg.norm(points - path[:1], axis=1)
-    a, b = path[:-1], path[1:]  # (M-1, 2)
-    ab = b - a
-    t = np.einsum("nmk,mk->nm", points[:, None, :] - a[None], ab) / np.maximum((ab**2).sum(1), 1e-9)
-    proj = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]  # (N, M-1, 2)
-    return np.linalg.norm(points[:, None, :] - proj, axis=-1).min(axis=1)
+    return project_onto_polyline(points, path)[1]
 
 
 def _job(args: tuple) -> dict:
