@@ -119,17 +119,20 @@ def test_bc_mode_is_deterministic_and_has_no_kl():
 def test_tiny_model_overfits_one_batch():
     torch.manual_seed(0)
     model = WorldModel(tiny_config())
-    batch = fake_batch()
+    batch = fake_batch()  # random pixels and labels: only memorisation lowers the loss
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
-    first = None
+    history = []
     for step in range(60):
-        total, _ = model.loss(batch, generator=g)
+        total, terms = model.loss(batch, generator=g)
         opt.zero_grad()
         total.backward()
         opt.step()
-        first = first if first is not None else total.item()
-    assert total.item() < 0.5 * first, (first, total.item())
+        history.append({k: float(v) for k, v in terms.items()} | {"total": float(total)})
+    first, last = history[0], history[-1]
+    assert last["rgb"] < 0.3 * first["rgb"], (first, last)
+    assert last["action"] < 0.8 * first["action"], (first, last)
+    assert last["total"] < 0.7 * first["total"], (first, last)
 
 
 def test_presets_and_dotted_overrides():

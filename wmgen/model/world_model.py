@@ -9,7 +9,8 @@ Training step t of a T-frame episode (``observe``):
   a_t = π(s_t [, H_{t-1}]),  z_t = [s_t, H_{t-1}] → decoders,  H_t = GRU(H_{t-1}, s_t)
 
 Loss (``loss``): L2 RGB + CE BEV (the decoder's) + L1 action + balanced KL(q ‖ p)
-(MILE's α = 0.75 on the prior's side; free nats on the posterior's side only); every
+(0.5 on the prior's side, 0.01 on the posterior's — see LossConfig; free nats on the
+posterior's side only); every
 term is a mean over batch and time (a sum over time divided by T).
 
 Deployment (``act``): encoder → history → posterior → policy; the prior is not run.
@@ -39,8 +40,14 @@ MODES = ("wm", "bc")
 class LossConfig:
     action_weight: float = 1.0  # L1 action (Laplace likelihood)
     kl_weight: float = 1.0
-    kl_dyn: float = 0.75  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
-    kl_rep: float = 0.25  # weight of KL(q ‖ sg(p)): regularises the posterior
+    # The KL is in nats summed over the state; the reconstruction terms are per-pixel means.
+    # With MILE's 0.75 / 0.25 the posterior collapsed (0.6 nats per step) and the small
+    # preset's policy never learned (action L1 0.135 at step 1 and at step 1800): information
+    # in s_t cost more KL than it saved in reconstruction. So the posterior's side is weighted
+    # lightly and the prior's side — which trains the prior and, through a_{t-1}, the policy —
+    # keeps DreamerV3's 0.5.
+    kl_dyn: float = 0.5  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
+    kl_rep: float = 0.01  # weight of KL(q ‖ sg(p)): regularises the posterior
     free_nats: float = 1.0  # the posterior's KL(q ‖ sg(p)) below this per step is not penalised
     # The same floor on the dynamics term would cut the KL's gradient to the prior — and through
     # a_{t-1} to the policy, the paper's recovery signal — whenever KL < free nats; so it is 0.
