@@ -25,12 +25,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --disable-pip-version-check -c $(VENV)/constraints.txt -e ".[$(EXTRAS)]"
 	@touch $@
 
-# Until the world model lands, the main job is the data pipeline: collect a small
-# dataset with the privileged expert in 2 worker processes, then summarise and validate it.
+# The main job, as far as it has landed: collect a small dataset with the privileged expert in
+# 2 worker processes, validate and summarise it, then drive the shipped world-model checkpoint
+# closed loop (from its own rendered sensors) with a 30° steering push, beside the expert.
 demo: install
 	$(BIN)/wmgen collect --out $(DEMO_OUT)/data --preset tiny --scenarios highway,roundabout,racetrack \
 		--episodes 6 --steps 80 --workers 2 --seed 0 --resume --rerun $(DEMO_OUT)/data.rrd
 	$(BIN)/wmgen info $(DEMO_OUT)/data
+	$(BIN)/wmgen eval --expert --scenarios highway,roundabout --seeds 1 --episodes 1 --steps 150 \
+		--disturb 30@50:3 --out $(DEMO_OUT)/expert.json --quiet > /dev/null
+	$(BIN)/wmgen eval --checkpoint checkpoints/small-wm --scenarios highway,roundabout --seeds 1 --episodes 1 \
+		--steps 150 --disturb 30@50:3 --out $(DEMO_OUT)/wm.json --quiet > /dev/null
+	$(BIN)/wmgen compare $(DEMO_OUT)/expert.json $(DEMO_OUT)/wm.json
 
 # pytest exits 5 when it collects no tests; that is not a failure of the suite.
 test: install

@@ -41,11 +41,12 @@ class LossConfig:
     action_weight: float = 1.0  # L1 action (Laplace likelihood)
     kl_weight: float = 1.0
     # The KL is in nats summed over the state; the reconstruction terms are per-pixel means.
-    # With MILE's 0.75 / 0.25 the posterior collapsed (0.6 nats per step) and the small
-    # preset's policy never learned (action L1 0.135 at step 1 and at step 1800): information
-    # in s_t cost more KL than it saved in reconstruction. So the posterior's side is weighted
-    # lightly and the prior's side — which trains the prior and, through a_{t-1}, the policy —
-    # keeps DreamerV3's 0.5.
+    # With MILE's 0.75 / 0.25 the small preset's posterior carried 0.6 nats per step and its
+    # policy never learned (action L1 0.111 over the first 100 of 1800 steps, 0.136 over the
+    # last 100), so the posterior's side is weighted lightly and the prior's side — which trains
+    # the prior and, through a_{t-1}, the policy — keeps DreamerV3's 0.5: over 1000 steps the
+    # action L1 then fell 0.110 -> 0.083 (BC, same data and steps: 0.106 -> 0.063). The gap to
+    # BC is still open (docs/results.md); treat these as the best measured, not settled.
     kl_dyn: float = 0.5  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
     kl_rep: float = 0.01  # weight of KL(q ‖ sg(p)): regularises the posterior
     free_nats: float = 1.0  # the posterior's KL(q ‖ sg(p)) below this per step is not penalised
