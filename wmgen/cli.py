@@ -58,7 +58,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         resume=args.resume,
         shard_range=args.shard_range,
     )
-    manifest = collect(cfg, progress=not args.quiet)
+    collect(cfg, progress=not args.quiet)
     if args.rerun:
         from wmgen.data.rerun_log import log_dataset_to_rerun
 
@@ -68,7 +68,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
         from wmgen.data.info import dataset_info, format_info
 
         print(format_info(dataset_info(args.out)))
-    del manifest
     return 0
 
 
@@ -133,13 +132,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.checkpoint is None and not args.expert:
         raise UserError("give --checkpoint RUN (a trained run or step folder) or --expert")
+    if args.checkpoint is not None and args.expert:
+        raise UserError("--checkpoint and --expert exclude each other")
     cfg = EvalConfig(
         checkpoint=None if args.expert else args.checkpoint, out=args.out, expert=args.expert,
         scenarios=tuple(args.scenarios), seeds=args.seeds, episodes=args.episodes, steps=args.steps,
         appearance=args.appearance, disturb=args.disturb, workers=args.workers, progress=not args.quiet,
     )
-    if args.checkpoint is not None and args.expert:
-        raise UserError("--checkpoint and --expert exclude each other")
     result = run_eval(cfg)
     print(comparison_table([result]))
     print(f"wrote {args.out} ({len(result['drives'])} drives in {result['wall_s']:.0f} s)")

@@ -9,8 +9,6 @@ may have overridden the steering), which the model feeds back as a_{t-1}.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 
@@ -52,7 +50,6 @@ class ModelAgent:
         self.sensors = SensorConfig.from_dict(self.meta["sensors"])
         self.name = self.meta["config"]["mode"]
         self.intrinsics = self.extrinsics = None
-        self.latencies: list[float] = []
 
     def reset(self, world) -> None:
         self.state = self.model.initial(1)
@@ -66,7 +63,6 @@ class ModelAgent:
         from wmgen.sim.drive import relative_motion
 
         torch = self.torch
-        t0 = time.perf_counter()
         rgb = self._tensor(obs["rgb"]).permute(0, 3, 1, 2)[None] / 255.0  # (1, NCAM, 3, H, W)
         pose = np.asarray(world.ego_pose, dtype=np.float64)
         motion = np.zeros(6, np.float32) if self.prev_pose is None else relative_motion(self.prev_pose, pose)
@@ -79,7 +75,6 @@ class ModelAgent:
             self._tensor(motion)[None], self.intrinsics, self.extrinsics,
         )
         self.prev_rgb, self.prev_pose = rgb, pose
-        self.latencies.append(time.perf_counter() - t0)
         return action[0].numpy().astype(np.float32)
 
     def applied(self, action: np.ndarray) -> None:
