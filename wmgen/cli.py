@@ -196,6 +196,9 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+# (new cmd_* functions go above this line; edit this file only with small inserts)
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -281,6 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("scenarios", cmd_scenarios, "List the driving scenarios, their routes and the appearance variants.")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+
+    # (new subcommands go above this line, one `p = add(...)` block each)
     return parser
 
 
