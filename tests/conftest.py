@@ -23,3 +23,16 @@ def tiny_dataset(tmp_path_factory):
         progress=False,
     )
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_dataset, tmp_path_factory):
+    """A tiny world-model (mode wm) run trained for 2 steps on ``tiny_dataset``: a real
+    checkpoint folder in wmgen's format, for commands that load one (eval, decode, view, report)."""
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    run = tmp_path_factory.mktemp("tiny_ckpt") / "run"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny", steps=2, batch_size=1, window=4,
+                      progress=False))
+    return run

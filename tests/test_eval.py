@@ -70,17 +70,6 @@ def test_aggregate_mean_std():
     assert a["mean"] == pytest.approx(0.3) and a["std"] == pytest.approx(0.1) and a["n"] == 2
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tiny_dataset, tmp_path_factory):
-    from wmgen.training.config import TrainConfig
-    from wmgen.training.loop import train
-
-    run = tmp_path_factory.mktemp("eval_ckpt") / "run"
-    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny", steps=2, batch_size=1, window=4,
-                      progress=False))
-    return run
-
-
 def test_eval_of_tiny_checkpoint_writes_valid_results(tiny_checkpoint, tmp_path):
     from wmgen.eval.runner import EvalConfig, run_eval
     from wmgen.eval.table import comparison_table, load_results
