@@ -4,6 +4,7 @@
 # plus a scenario no training drive saw (intersection). Writes results JSON + markdown tables.
 #
 #   benchmarks/study.sh [OUT_DIR]          (default: benchmarks/results/study)
+#   WM=runs/x BC=runs/y EXPERT=0 benchmarks/study.sh   other checkpoints; reuse the expert rows
 #
 # Shipped checkpoints: checkpoints/small-wm, checkpoints/small-bc (see checkpoints/README.md).
 set -euo pipefail
@@ -16,9 +17,12 @@ COMMON="--seeds 3 --episodes 2 --steps 300 --workers 2 --quiet"
 W=.venv/bin/wmgen
 mkdir -p "$OUT"
 start=$(date +%s)
-$W eval --expert $COMMON --out "$OUT/expert-clean.json" > /dev/null
-$W eval --expert $COMMON --disturb "$PUSH" --out "$OUT/expert-push.json" > /dev/null
-$W eval --expert $COMMON --scenarios intersection --out "$OUT/expert-intersection.json" > /dev/null
+# The expert's drives depend only on the seeds: EXPERT=0 reuses its results from an earlier run.
+if [ "${EXPERT:-1}" = 1 ] || [ ! -f "$OUT/expert-intersection.json" ]; then
+  $W eval --expert $COMMON --out "$OUT/expert-clean.json" > /dev/null
+  $W eval --expert $COMMON --disturb "$PUSH" --out "$OUT/expert-push.json" > /dev/null
+  $W eval --expert $COMMON --scenarios intersection --out "$OUT/expert-intersection.json" > /dev/null
+fi
 for m in bc wm; do
   ck=$([ $m = wm ] && echo "$WM" || echo "$BC")
   $W eval --checkpoint "$ck" $COMMON --out "$OUT/$m-clean.json" > /dev/null

@@ -196,6 +196,98 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    cfg = ViewConfig(
+        checkpoint=args.checkpoint, decoder=args.decoder,
+        decoder_checkpoint=args.decoder_checkpoint, data=args.data, host=args.host, port=args.port,
+        export_dir=args.export_dir, warmup=args.warmup,
+    )
+    app = ViewerServer(cfg)  # loads and checks everything before a socket opens
+    if cfg.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: --host {cfg.host}: the viewer is reachable from the network "
+              "(no authentication)", file=sys.stderr)
+    url = app.start()
+    print(f"wmgen view: open {url} (Ctrl-C or SIGTERM stops it)", flush=True)
+    app.serve_forever()
+    print("wmgen view: stopped", flush=True)
+    return 0
+
+
+def cmd_decode(args: argparse.Namespace) -> int:
+    from wmgen.studio.decode import DecodeConfig, format_summary, parse_episode_ids, run_decode
+
+    if args.data is not None and args.episodes is None:
+        raise UserError("--data needs --episodes IDS (e.g. 0,2,5-7 or all)")
+    cfg = DecodeConfig(
+        out=args.out, checkpoint=args.checkpoint, decoder=args.decoder,
+        decoder_checkpoint=args.decoder_checkpoint, data=args.data,
+        episodes=parse_episode_ids(args.episodes) if args.episodes else (), scenario=args.scenario,
+        seed=args.seed, appearance=args.appearance, disturb=args.disturb, start=args.start,
+        warmup=args.warmup, frames=args.frames, imagine=tuple(args.imagine or ()), horizon=args.horizon,
+        steps_diffusion=args.steps_diffusion, fps=args.fps, progress=not (args.quiet or args.json),
+    )
+    summary = run_decode(cfg)
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    elif not args.quiet:
+        print(format_summary(summary))
+    return 0
+
+
+def cmd_train_vae(args: argparse.Namespace) -> int:
+    from wmgen.training.vae import TrainVAEConfig, train_vae
+
+    cfg = TrainVAEConfig(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                         seed=args.seed, checkpoint_every=args.checkpoint_every, resume=args.resume,
+                         progress=not args.quiet)
+    s = train_vae(cfg)
+    print(f"trained the VAE {s['steps']} steps ({s['steps_this_call']} now, {s['s_per_step']:.2f} s/step); "
+          f"checkpoint {s['checkpoint']} (use it as --vae {args.out})")
+    return 0
+
+
+def cmd_train_decoder(args: argparse.Namespace) -> int:
+    from wmgen.training.decoder_train import TrainDecoderConfig, train_decoder
+
+    cfg = TrainDecoderConfig(
+        checkpoint=args.checkpoint, data=args.data, out=args.out, decoder=args.decoder, vae=args.vae,
+        steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+        checkpoint_every=args.checkpoint_every, decoder_config=_overrides(args.set), resume=args.resume,
+        progress=not args.quiet,
+    )
+    s = train_decoder(cfg)
+    print(f"trained the {args.decoder} decoder {s['steps']} steps ({s['steps_this_call']} now, "
+          f"{s['s_per_step']:.2f} s/step); decoder folder {s['checkpoint']}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from wmgen.report import ReportConfig, build_report, json_path
+
+    cfg = ReportConfig(
+        checkpoint=args.checkpoint, out=args.out, decoder=args.decoder,
+        decoder_checkpoint=args.decoder_checkpoint, scenarios=tuple(args.scenarios), seeds=args.seeds,
+        steps=args.steps, data=args.data, data_drives=args.drives, results=tuple(args.results or ()),
+        fresh_eval=not args.no_eval, eval_steps=args.eval_steps, workers=args.workers, warmup=args.warmup,
+        horizon=args.horizon, real_steps=args.real_steps, progress=not args.quiet,
+    )
+    report = build_report(cfg)
+    print(f"wrote {args.out} and {json_path(args.out)}: {report['summary']['flags']} finding(s)")
+    for f in report["summary"]["findings"]:
+        print(f"  [{f['section']}] {f['text']}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from wmgen.demo import DemoConfig, run_demo
+
+    run_demo(DemoConfig(out=args.out, tiny=args.tiny, serve=not args.no_serve, port=args.port,
+                        progress=not args.quiet, checkpoints=args.checkpoints, workers=args.workers))
+    return 0
+
+
 # (new cmd_* functions go above this line; edit this file only with small inserts)
 
 
@@ -284,6 +376,107 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("scenarios", cmd_scenarios, "List the driving scenarios, their routes and the appearance variants.")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+
+    p = add("view", cmd_view, "Steer an imagined episode in the browser (viser).")
+    p.add_argument("--checkpoint", default="checkpoints/small-wm",
+                   help="world-model run or step folder (default: checkpoints/small-wm)")
+    p.add_argument("--decoder", default="stylegan",
+                   help="decoder shown first (default: stylegan, the model's own)")
+    p.add_argument("--decoder-checkpoint", default=None, metavar="DIR",
+                   help="a decoder folder from `wmgen train-decoder` (e.g. diffusion) for --decoder")
+    p.add_argument("--data", default=None,
+                   help="dataset directory for recorded episodes (default: fresh drives only)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1; 0.0.0.0 = reachable from the network)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--export-dir", default="wmgen-exports",
+                   help="where exported videos and .rrd files go (default ./wmgen-exports)")
+    p.add_argument("--warmup", type=int, default=4,
+                   help="real frames the posterior sees before imagining (default 4)")
+
+    p = add("decode", cmd_decode, "Render real episodes beside decoded reconstructions and imagined rollouts "
+                                  "(mp4, webm, png grids, summary.json with quality metrics).")
+    p.add_argument("--checkpoint", default="checkpoints/small-wm", help="world-model run or step_* folder")
+    p.add_argument("--decoder", default="stylegan", help="registered decoder name (see `wmgen decoders`)")
+    p.add_argument("--decoder-checkpoint", default=None, metavar="DIR",
+                   help="decoder folder from `wmgen train-decoder` (needed for post-hoc decoders)")
+    p.add_argument("--data", default=None, metavar="DIR", help="dataset directory of recorded episodes")
+    p.add_argument("--episodes", default=None, metavar="IDS", help="drive indices with --data: 0,2,5-7 or all")
+    p.add_argument("--scenario", default=None, help="drive one fresh episode of this scenario instead")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fresh drive (default 0)")
+    p.add_argument("--appearance", default=None, help="appearance of the fresh drive (default clear)")
+    p.add_argument("--disturb", default="", metavar="SPEC", help="real pushes in the fresh drive, e.g. '30@20:3'")
+    p.add_argument("--start", type=int, default=0, help="first real frame (default 0)")
+    p.add_argument("--warmup", type=int, default=10, help="real frames before imagination (default 10)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="reconstruction frames (default: to the end; 60 for a fresh drive)")
+    p.add_argument("--imagine", action="append", metavar="SCRIPT",
+                   help="imagine after the warm-up under an action script, e.g. 'policy', 'push:30@2-3', "
+                        "'brake@0-5'; repeatable (docs/decode.md)")
+    p.add_argument("--horizon", type=int, default=20, help="imagined steps (default 20)")
+    p.add_argument("--steps-diffusion", type=int, default=None, metavar="N",
+                   help="sampling steps for decoders that take them (diffusion)")
+    p.add_argument("--fps", type=float, default=10.0, help="video frame rate (default 10 = real time)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--json", action="store_true", help="print summary.json")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+
+    p = add("train-vae", cmd_train_vae, "Train the diffusion decoder's RGB autoencoder (diffusers AutoencoderKL) on a dataset's camera frames.")
+    p.add_argument("--data", required=True, help="dataset directory written by `wmgen collect`")
+    p.add_argument("--out", required=True, help="run directory (step_* folders are diffusers AutoencoderKL folders)")
+    p.add_argument("--steps", type=int, default=3000, help="optimizer steps (default: 3000)")
+    p.add_argument("--batch-size", type=int, default=16, help="frames per step (default: 16)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default: 1e-3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default: 250)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("train-decoder", cmd_train_decoder, "Train a decoder post hoc on the latent sequences of a frozen world model.")
+    p.add_argument("--checkpoint", required=True, help="world-model run or step_* folder (kept frozen)")
+    p.add_argument("--decoder", default="diffusion", help="registered decoder to train (default: diffusion; see `wmgen decoders`)")
+    p.add_argument("--data", required=True, help="dataset directory written by `wmgen collect`")
+    p.add_argument("--out", required=True, help="run directory; its step_* folders are decoder folders")
+    p.add_argument("--vae", default=None, help="diffusion: a `wmgen train-vae` run or a local diffusers AutoencoderKL folder")
+    p.add_argument("--steps", type=int, default=3000, help="optimizer steps (default: 3000)")
+    p.add_argument("--batch-size", type=int, default=8, help="12-frame windows per step (default: 8)")
+    p.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (default: 5e-4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default: 250)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a decoder config field (JSON value), e.g. --set clip_frames=8; repeatable")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("report", cmd_report, "Write a self-contained HTML safety-inspection report (+ report.json) of a checkpoint.")
+    p.add_argument("--checkpoint", required=True, help="run directory or step_* folder written by `wmgen train`")
+    p.add_argument("--out", required=True, help="the .html file to write; report.json goes beside it")
+    p.add_argument("--decoder", default="stylegan", help="registered decoder (default: the model's own stylegan)")
+    p.add_argument("--decoder-checkpoint", default=None, help="folder of a post-hoc decoder (`wmgen train-decoder`)")
+    p.add_argument("--scenarios", type=_csv, default=["highway", "roundabout"], help="scenarios of the fresh drives")
+    p.add_argument("--seeds", type=int, default=2, help="fresh held-out drives per scenario (default 2)")
+    p.add_argument("--steps", type=int, default=80, help="frames per fresh drive (default 80)")
+    p.add_argument("--data", default=None, help="dataset directory: inspect its first --drives drives instead")
+    p.add_argument("--drives", type=int, default=4, help="drives of --data to inspect (default 4)")
+    p.add_argument("--results", nargs="+", default=None, metavar="RESULTS.json",
+                   help="results files of `wmgen eval` for the closed-loop section (default: a fresh short eval)")
+    p.add_argument("--no-eval", action="store_true", help="no fresh evaluation when --results is not given")
+    p.add_argument("--eval-steps", type=int, default=150, help="frames per drive of the fresh evaluation")
+    p.add_argument("--workers", type=int, default=0, help="processes for the fresh evaluation (0 = this one)")
+    p.add_argument("--warmup", type=int, default=10, help="real frames before imagination starts (default 10)")
+    p.add_argument("--horizon", type=int, default=30, help="imagined steps per counterfactual (default 30)")
+    p.add_argument("--real-steps", type=int, default=60, help="frames of each real pushed drive (default 60)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("demo", cmd_demo, "The main job: closed-loop drives, metrics table, counterfactual video, report, viewer.")
+    p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
+    p.add_argument("--tiny", action="store_true",
+                   help="CI scale (~1 min): trains its own tiny checkpoints first (also env WMGEN_DEMO_TINY=1)")
+    p.add_argument("--no-serve", action="store_true", help="stop after the report (do not start the viewer)")
+    p.add_argument("--port", type=int, default=8080, help="viewer port on 127.0.0.1 (default 8080)")
+    p.add_argument("--checkpoints", default=None, help="folder with small-wm/ and small-bc/ (default: the shipped)")
+    p.add_argument("--workers", type=int, default=2, help="evaluation worker processes (default 2)")
+    p.add_argument("--quiet", action="store_true", help="no stage headers or progress bars")
 
     # (new subcommands go above this line, one `p = add(...)` block each)
     return parser

@@ -1,0 +1,195 @@
+"""Benchmark decoders: reconstruction quality and speed on held-out episodes.
+
+Run:  .venv/bin/python benchmarks/bench_decoders.py --checkpoint checkpoints/small-wm \\
+          --data /work/runs/heldout-small [--diffusion DIR] [--steps-diffusion N]
+Writes benchmarks/results/decoders.json and decoders.md (a markdown table) and prints it.
+
+Held-out episodes are drives the world model never trained on, e.g. a fresh
+``wmgen collect --seed 999`` set with the checkpoint's sensor preset. For each episode
+the posterior means over all its frames give the latents (the same latents for every
+decoder); each decoder decodes them and is scored against the real frames
+(``wmgen.studio.quality``): RGB PSNR (dB) and SSIM, BEV per-class IoU and mIoU,
+temporal consistency, and decode speed (frames/s, after one untimed warm-up call, with
+``--threads`` torch threads). A decoder-free reference row predicts every frame as the
+episode's mean real frame and per-pixel majority BEV class (it sees the real frames, so
+it is a bar to clear, not a model). Decoders: ``stylegan`` = the checkpoint's jointly trained
+decoder; ``diffusion`` = a folder written by ``wmgen train-decoder`` (``--diffusion``).
+
+Targets from the issue (a benchmark, not a test): StyleGAN PSNR >= 25 dB and BEV mIoU
+>= 0.8 on held-out episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from wmgen.fileio import atomic_write_json, atomic_write_text
+from wmgen.sim.config import BEV_CLASSES
+from wmgen.studio.decode import parse_episode_ids
+from wmgen.studio.decoding import decode_latents, resolve_decoder
+from wmgen.studio.episodes import check_model_shapes, check_sensors, load_recorded, recorded_drives
+from wmgen.studio.imagine import warm_up
+from wmgen.studio.quality import mean_metrics, reconstruction_metrics
+
+BASELINE = "reference: episode-mean frame (no model)"
+TARGETS = {"psnr_db": 25.0, "bev_miou": 0.8}  # for stylegan, from the issue
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def decode_timed(decoder, latents: torch.Tensor, steps: int | None) -> tuple:
+    decode_latents(decoder, latents[:, :2], steps)  # untimed: first-call allocations
+    t0 = time.perf_counter()
+    out = decode_latents(decoder, latents, steps, generator=torch.Generator().manual_seed(0))
+    return out, time.perf_counter() - t0
+
+
+def bench(args: argparse.Namespace) -> dict:
+    from wmgen.training.checkpoint import load_model
+
+    torch.set_num_threads(args.threads)
+    model, meta = load_model(args.checkpoint)
+    decoders = {
+        "stylegan": resolve_decoder(model, "stylegan", args.stylegan, model_checkpoint=meta["path"])
+    }
+    if args.diffusion:
+        decoders["diffusion"] = resolve_decoder(
+            model, "diffusion", args.diffusion, model_checkpoint=meta["path"]
+        )
+    ids = parse_episode_ids(args.episodes) or tuple(
+        int(d["index"]) for d in recorded_drives(args.data)
+    )
+    rows: dict[str, list[dict]] = {name: [] for name in decoders}
+    for i in ids:
+        ep = load_recorded(args.data, i)
+        check_sensors(ep, meta.get("sensors"), f"checkpoint {meta['path']}")
+        check_model_shapes(ep, model)
+        n = ep.frames if args.frames is None else min(args.frames, ep.frames)
+        with torch.no_grad():
+            latents = warm_up(model, ep, n).latents  # (1, n, L)
+        for name, decoder in decoders.items():
+            out, seconds = decode_timed(
+                decoder, latents, args.steps_diffusion if name == "diffusion" else None
+            )
+            rgb = out.rgb[0].permute(0, 1, 3, 4, 2).numpy()  # (n, NCAM, H, W, 3)
+            m = reconstruction_metrics(ep.rgb[:n], rgb, ep.bev[:n], out.bev[0].numpy(), BEV_CLASSES)
+            m.update(
+                decode_fps=n / seconds, drive=i, scenario=ep.scenario, appearance=ep.appearance
+            )
+            rows[name].append(m)
+            print(
+                f"drive {i} ({ep.scenario}, {n} frames) {name}: PSNR {m['psnr_db']:.2f} dB, "
+                f"SSIM {m['ssim']:.3f}, mIoU {m['bev_miou']:.3f}, {m['decode_fps']:.0f} fps",
+                file=sys.stderr,
+            )
+        # a decoder-free reference: every frame predicted as the episode's mean real frame and
+        # per-pixel majority BEV class; a decoder near it has learned little beyond the average
+        mean_rgb = np.broadcast_to(ep.rgb[:n].astype(np.float32).mean(0) / 255.0, ep.rgb[:n].shape)
+        counts = np.stack([(ep.bev[:n] == c).sum(0) for c in range(len(BEV_CLASSES))])
+        majority = np.broadcast_to(counts.argmax(0), ep.bev[:n].shape)
+        m = reconstruction_metrics(ep.rgb[:n], mean_rgb, ep.bev[:n], majority, BEV_CLASSES)
+        m.update(decode_fps=None, drive=i, scenario=ep.scenario, appearance=ep.appearance)
+        rows.setdefault(BASELINE, []).append(m)
+    results = {}
+    for name, per_episode in rows.items():
+        mean = mean_metrics(per_episode)
+        results[name] = {"mean": mean, "episodes": per_episode}
+        if name == "stylegan":
+            results[name]["targets"] = {
+                k: {"target": v, "measured": mean[k], "met": mean[k] is not None and mean[k] >= v}
+                for k, v in TARGETS.items()
+            }
+    return {
+        "checkpoint": meta["path"],
+        "checkpoint_git_commit": meta.get("provenance", {}).get("git_commit"),
+        "data": str(args.data),
+        "episodes": list(ids),
+        "frames_per_episode": args.frames,
+        "steps_diffusion": args.steps_diffusion,
+        "torch_threads": args.threads,
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "torch": torch.__version__,
+        "decoders": results,
+    }
+
+
+def markdown(res: dict) -> str:
+    lines = [
+        (
+            f"Decoder quality on held-out episodes `{res['data']}` (drives {res['episodes']}), "
+            f"checkpoint `{res['checkpoint']}`, {res['torch_threads']} torch thread(s)."
+        ),
+        "",
+        "| decoder | frames | RGB PSNR (dB) | RGB SSIM | BEV mIoU | "
+        + " | ".join(f"IoU {c}" for c in BEV_CLASSES)
+        + " | temporal consistency | decode fps |",
+        "|---" * (7 + len(BEV_CLASSES)) + "|",
+    ]
+
+    def f(v, fmt):
+        return "n/a" if v is None else format(v, fmt)
+
+    for name, r in res["decoders"].items():
+        m = r["mean"]
+        ious = " | ".join(f(m["bev_iou"].get(c), ".3f") for c in BEV_CLASSES)
+        lines.append(
+            f"| {name} | {m['frames']} | {f(m['psnr_db'], '.2f')} | {f(m['ssim'], '.3f')} | "
+            f"{f(m['bev_miou'], '.3f')} | {ious} | {f(m['temporal_consistency'], '.4f')} | "
+            f"{f(m['decode_fps'], '.0f')} |"
+        )
+    t = res["decoders"]["stylegan"].get("targets", {})
+    if t:
+        lines += [
+            "",
+            "Targets (stylegan): "
+            + ", ".join(
+                f"{k} >= {v['target']} ({'met' if v['met'] else 'not met'}: "
+                f"{f(v['measured'], '.3f')})"
+                for k, v in t.items()
+            ),
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", default="checkpoints/small-wm")
+    p.add_argument(
+        "--data", required=True, help="held-out dataset directory (e.g. wmgen collect --seed 999)"
+    )
+    p.add_argument("--episodes", default="all", help="drive indices: 0,2,5-7 or all (default)")
+    p.add_argument("--frames", type=int, default=None, help="frames per episode (default: all)")
+    p.add_argument(
+        "--stylegan",
+        default=None,
+        metavar="DIR",
+        help="a saved stylegan folder instead of the joint one",
+    )
+    p.add_argument(
+        "--diffusion",
+        default=None,
+        metavar="DIR",
+        help="a diffusion decoder folder (wmgen train-decoder)",
+    )
+    p.add_argument("--steps-diffusion", type=int, default=None, help="diffusion sampling steps")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--out", default=str(RESULTS / "decoders.json"))
+    args = p.parse_args()
+    res = bench(args)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, res)
+    table = markdown(res)
+    atomic_write_text(out.with_suffix(".md"), table)
+    print(table)
+    print(f"wrote {out} and {out.with_suffix('.md')}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,341 @@
+"""``wmgen decode`` end to end through ``wmgen.cli.main``: recorded and fresh episodes,
+imagined counterfactuals, the files and summary it writes, and its errors (exit 2)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wmgen.cli import main
+from wmgen.sim.config import BEV_CLASSES
+from wmgen.studio.render import read_video
+
+
+@pytest.fixture(scope="module")
+def tiny_bc_checkpoint(tiny_dataset, tmp_path_factory):
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    run = tmp_path_factory.mktemp("tiny_bc") / "run"
+    train(
+        TrainConfig(
+            data=str(tiny_dataset),
+            out=str(run),
+            preset="tiny",
+            mode="bc",
+            steps=1,
+            batch_size=1,
+            window=4,
+            progress=False,
+        )
+    )
+    return run
+
+
+def _run(capsys, *argv) -> tuple[int, str, str]:
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _check_media(files: dict, frames: int) -> None:
+    assert set(files) == {"mp4", "webm", "png"}
+    for kind in ("mp4", "webm"):
+        video = read_video(files[kind])
+        assert video.shape[0] == frames and video.shape[3] == 3 and video.shape[1] > 100
+    assert Path(files["png"]).stat().st_size > 1000
+
+
+def test_decode_recorded_episode(tiny_dataset, tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "dec"
+    rc, stdout, err = _run(
+        capsys,
+        "decode",
+        "--checkpoint",
+        tiny_checkpoint,
+        "--data",
+        tiny_dataset,
+        "--episodes",
+        "0,1",
+        "--start",
+        "2",
+        "--frames",
+        "6",
+        "--warmup",
+        "3",
+        "--horizon",
+        "4",
+        "--imagine",
+        "push:30@2-3",
+        "--imagine",
+        "brake@0-",
+        "--out",
+        out,
+        "--json",
+    )
+    assert rc == 0, err
+    summary = json.loads(stdout)
+    assert summary == json.loads((out / "summary.json").read_text())
+    assert [e["name"] for e in summary["episodes"]] == ["drive_0000", "drive_0001"]
+    ep = summary["episodes"][0]
+    rec = ep["reconstruction"]
+    assert rec["frames"] == [2, 7]
+    _check_media(rec["files"], 6)
+    m = rec["metrics"]
+    assert 0 < m["psnr_db"] < 100 and -1 <= m["ssim"] <= 1 and 0 <= m["bev_miou"] <= 1
+    assert set(m["bev_iou"]) == set(BEV_CLASSES) and m["temporal_consistency"] >= 0
+    assert m["decode_fps"] > 0 and m["frames"] == 6
+    assert summary["metrics_mean"]["frames"] == 12
+    assert [im["script"] for im in ep["imagined"]] == ["push:30@2-3", "brake@0-"]
+    for im in ep["imagined"]:
+        _check_media(im["files"], 3 + 4)  # warm-up + imagined frames
+        assert im["warmup_frames"] == [2, 4]
+    trace = json.loads(Path(ep["trace"]).read_text())
+    assert len(trace["reconstruction"]) == 6
+    push = trace["imagined"][0]["steps"]
+    assert [s["scripted"] for s in push] == [False, False, True, True]
+    assert push[2]["applied"][0] == pytest.approx(30 / 45, abs=1e-4)
+    assert all(s["applied"][1] == -1.0 for s in trace["imagined"][1]["steps"])
+    assert not list(out.rglob("*.tmp*"))
+
+
+def test_decode_fresh_scenario(tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "fresh"
+    rc, stdout, err = _run(
+        capsys,
+        "decode",
+        "--checkpoint",
+        tiny_checkpoint,
+        "--scenario",
+        "highway",
+        "--seed",
+        "4",
+        "--frames",
+        "5",
+        "--warmup",
+        "3",
+        "--horizon",
+        "4",
+        "--imagine",
+        "push:30@2-3",
+        "--out",
+        out,
+        "--quiet",
+    )
+    assert rc == 0, err
+    assert stdout == ""
+    summary = json.loads((out / "summary.json").read_text())
+    ep = summary["episodes"][0]
+    assert ep["name"] == "highway_seed4" and ep["source"].startswith("fresh:")
+    _check_media(ep["reconstruction"]["files"], 5)
+    _check_media(ep["imagined"][0]["files"], 7)
+    assert (out / "highway_seed4" / "imagine_01_push-30-2-3.webm").is_file()
+    assert summary["metrics_mean"]["psnr_db"] == ep["reconstruction"]["metrics"]["psnr_db"]
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--decoder", "nope"], "unknown decoder 'nope'; registered decoders: "),
+        (["--episodes", "5"], "out of range"),
+        (["--episodes", "0", "--imagine", "jump@1"], "unknown action 'jump'"),
+        (["--episodes", "0", "--start", "500"], "--start 500"),
+        (["--episodes", "x"], "--episodes: 'x'"),
+    ],
+)
+def test_decode_bad_input_exits_2(tiny_dataset, tiny_checkpoint, tmp_path, capsys, extra, message):
+    argv = [
+        "decode",
+        "--checkpoint",
+        tiny_checkpoint,
+        "--data",
+        tiny_dataset,
+        "--out",
+        tmp_path / "o",
+    ]
+    if "--episodes" not in extra:
+        argv += ["--episodes", "0"]
+    rc, _, err = _run(capsys, *argv, *extra)
+    assert rc == 2
+    last = err.strip().splitlines()[-1]  # after any progress bar: one line
+    assert last.startswith("wmgen decode: error:") and message in last
+
+
+def test_decode_bc_checkpoint_cannot_imagine(tiny_dataset, tiny_bc_checkpoint, tmp_path, capsys):
+    base = [
+        "decode",
+        "--checkpoint",
+        tiny_bc_checkpoint,
+        "--data",
+        tiny_dataset,
+        "--episodes",
+        "0",
+        "--frames",
+        "3",
+        "--out",
+        tmp_path / "bc",
+    ]
+    rc, _, err = _run(capsys, *base, "--imagine", "policy")
+    assert rc == 2 and "behaviour-cloning" in err and "no prior" in err
+    assert not (tmp_path / "bc" / "summary.json").exists()
+    # reconstructions need no prior: they work with a bc checkpoint
+    rc, _, err = _run(capsys, *base, "--quiet")
+    assert rc == 0, err
+
+
+def test_decode_source_and_decoder_errors(
+    tiny_dataset, tiny_checkpoint, tmp_path, capsys, monkeypatch
+):
+    from wmgen.decoders.registry import DECODERS
+
+    base = ["decode", "--checkpoint", tiny_checkpoint, "--out", tmp_path / "o"]
+    rc, _, err = _run(capsys, *base)
+    assert rc == 2 and "--data DIR --episodes IDS" in err
+    rc, _, err = _run(capsys, *base, "--data", tiny_dataset)
+    assert rc == 2 and "--episodes" in err
+    # a post-hoc decoder (registered, not the model's own) needs its folder
+    monkeypatch.setitem(DECODERS, "posthoc", DECODERS["stylegan"])
+    rc, _, err = _run(
+        capsys, *base, "--data", tiny_dataset, "--episodes", "0", "--decoder", "posthoc"
+    )
+    assert rc == 2 and "--decoder-checkpoint" in err
+
+
+def test_decode_sensor_mismatch(tiny_dataset, tmp_path, capsys):
+    small = Path(__file__).resolve().parents[1] / "checkpoints" / "small-wm"
+    if not (small / "config.json").is_file():
+        pytest.skip("the shipped checkpoints/small-wm is not in this checkout")
+    rc, _, err = _run(
+        capsys,
+        "decode",
+        "--checkpoint",
+        small,
+        "--data",
+        tiny_dataset,
+        "--episodes",
+        "0",
+        "--out",
+        tmp_path / "o",
+    )
+    assert rc == 2 and "other sensors" in err and "width=32 vs 64" in err
+
+
+def test_bench_decoders_runs_on_tiny(tiny_dataset, tiny_checkpoint):
+    import argparse
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_decoders.py"
+    spec = importlib.util.spec_from_file_location("bench_decoders", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    args = argparse.Namespace(
+        checkpoint=str(tiny_checkpoint),
+        data=str(tiny_dataset),
+        episodes="all",
+        frames=5,
+        stylegan=None,
+        diffusion=None,
+        steps_diffusion=None,
+        threads=1,
+    )
+    res = bench.bench(args)
+    sg = res["decoders"]["stylegan"]
+    assert res["episodes"] == [0, 1] and sg["mean"]["frames"] == 10 and len(sg["episodes"]) == 2
+    assert sg["targets"]["psnr_db"]["target"] == 25.0 and sg["mean"]["decode_fps"] > 0
+    ref = res["decoders"][bench.BASELINE]["mean"]
+    assert 0 < ref["psnr_db"] < 100 and 0 < ref["bev_miou"] <= 1
+    table = bench.markdown(res)
+    assert (
+        table.count("\n| ") == 3 and "not met" in table
+    )  # header + 2 rows; a 2-step model misses them
+
+
+def test_decode_with_a_posthoc_diffusion_decoder(tiny_dataset, tiny_checkpoint, tmp_path, capsys):
+    pytest.importorskip(
+        "diffusers", reason="the diffusion decoder needs diffusers (pip install 'wmgen[diffusion]')"
+    )
+    vae, dec = tmp_path / "vae", tmp_path / "dec"
+    assert (
+        main(
+            [
+                "train-vae",
+                "--data",
+                str(tiny_dataset),
+                "--out",
+                str(vae),
+                "--steps",
+                "1",
+                "--batch-size",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "train-decoder",
+                "--checkpoint",
+                str(tiny_checkpoint),
+                "--data",
+                str(tiny_dataset),
+                "--vae",
+                str(vae),
+                "--out",
+                str(dec),
+                "--steps",
+                "1",
+                "--batch-size",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    capsys.readouterr()
+    base = [
+        "decode",
+        "--checkpoint",
+        tiny_checkpoint,
+        "--data",
+        tiny_dataset,
+        "--episodes",
+        "0",
+        "--frames",
+        "3",
+        "--decoder",
+        "diffusion",
+        "--out",
+        tmp_path / "o",
+        "--quiet",
+    ]
+    rc, _, err = _run(capsys, *base)
+    assert rc == 2 and "--decoder-checkpoint" in err
+    rc, _, err = _run(
+        capsys,
+        *base,
+        "--decoder-checkpoint",
+        dec,
+        "--steps-diffusion",
+        "2",
+        "--imagine",
+        "push:30@0",
+        "--warmup",
+        "2",
+        "--horizon",
+        "2",
+    )
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    rec = summary["episodes"][0]["reconstruction"]
+    _check_media(rec["files"], 3)
+    assert summary["decoder"] == "diffusion" and 0 < rec["metrics"]["psnr_db"] < 100
+    # the same seed gives the same sampled frames
+    first = read_video(rec["files"]["webm"])
+    rc, _, err = _run(capsys, *base, "--decoder-checkpoint", dec, "--steps-diffusion", "2")
+    assert rc == 0, err
+    assert np.abs(read_video(rec["files"]["webm"]).astype(int) - first.astype(int)).max() <= 2

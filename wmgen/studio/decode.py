@@ -1,0 +1,398 @@
+"""``wmgen decode``: batch renders of real episodes beside what a decoder makes of the latents.
+
+For every episode (recorded drives of a dataset, or one fresh drive of a scenario):
+
+* **reconstruction** — the posterior means over the real frames ``start ..``, decoded:
+  ``reconstruction.{mp4,webm,png}`` (panel per frame: real camera | decoded RGB | real
+  BEV | decoded BEV, the policy's action vs the applied one) and quality metrics
+  (``wmgen.studio.quality``) plus the decoder's speed in frames per second;
+* **imagination** (one per ``--imagine`` script) — ``warmup`` real frames through the
+  posterior, then ``horizon`` prior steps under the script (``wmgen.studio.imagine``):
+  ``imagine_NN_<script>.{mp4,webm,png}``; imagined steps have no real frame.
+
+Output directory::
+
+    OUT/summary.json                 what was written, metrics, decode fps (also --json)
+    OUT/<episode>/reconstruction.mp4 .webm .png
+    OUT/<episode>/imagine_01_push-30-2-3.mp4 .webm .png
+    OUT/<episode>/trace.json         per-frame actions: policy, applied, expert
+
+``<episode>`` is ``drive_NNNN`` (recorded) or ``<scenario>_seed<K>`` (fresh). The
+``.webm`` files play in a browser; ``.mp4`` (mp4v) in desktop players; the ``.png`` is a
+grid of a few frames side by side.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from wmgen.errors import WmgenError
+from wmgen.fileio import atomic_write_json
+from wmgen.sim.config import BEV_CLASSES
+from wmgen.sim.disturbance import MAX_STEERING_DEG
+from wmgen.studio import render
+from wmgen.studio.decoding import decode_latents, resolve_decoder
+from wmgen.studio.episodes import (
+    RealEpisode,
+    check_model_shapes,
+    check_sensors,
+    drive_fresh,
+    load_recorded,
+)
+from wmgen.studio.imagine import ActionScript, imagine, parse_action_script, require_prior, warm_up
+from wmgen.studio.quality import mean_metrics, reconstruction_metrics
+
+VIDEO_EXTS = (".mp4", ".webm")
+
+
+@dataclass
+class DecodeConfig:
+    out: str
+    checkpoint: str = "checkpoints/small-wm"
+    decoder: str = "stylegan"
+    decoder_checkpoint: str | None = None
+    data: str | None = None  # recorded episodes: a dataset directory ...
+    episodes: tuple[int, ...] = ()  # ... and drive indices (empty with data = every drive)
+    scenario: str | None = None  # or one fresh drive of this scenario ...
+    seed: int = 0  # ... with this seed
+    appearance: str | None = None  # fresh drives only (default "clear")
+    disturb: str = ""  # fresh drives only: real disturbances, e.g. "30@20:3"
+    start: int = 0  # first real frame used
+    warmup: int = 10  # real frames before imagination
+    frames: int | None = None  # reconstruction frames (None = to the end; fresh: 60)
+    imagine: tuple[str, ...] = ()  # action scripts, one imagined rollout each
+    horizon: int = 20  # imagined steps
+    steps_diffusion: int | None = None  # sampling steps for decoders that take them
+    fps: float = 10.0
+    size: int = 192  # panel tile height [px]
+    grid_frames: int = 6  # frames in each .png grid
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if (self.data is None) == (self.scenario is None):
+            raise WmgenError(
+                "give either --data DIR --episodes IDS (recorded) or --scenario S --seed K (fresh)"
+            )
+        if self.scenario is not None and self.episodes:
+            raise WmgenError("--episodes selects recorded drives; it needs --data, not --scenario")
+        for name, value, low in (
+            ("--start", self.start, 0),
+            ("--warmup", self.warmup, 1),
+            ("--horizon", self.horizon, 1),
+            ("--frames", self.frames, 1),
+            ("--steps-diffusion", self.steps_diffusion, 1),
+        ):
+            if value is not None and value < low:
+                raise WmgenError(f"{name} must be >= {low}, got {value}")
+        self.episodes = tuple(int(e) for e in self.episodes)
+        self.imagine = tuple(self.imagine)
+
+
+def parse_episode_ids(text: str) -> tuple[int, ...]:
+    """``"0,2,5-7"`` → (0, 2, 5, 6, 7); ``"all"`` → () (= every drive)."""
+    if text.strip().lower() == "all":
+        return ()
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
+            raise WmgenError(
+                f"--episodes: {part!r} is not a drive index or range (e.g. '0,2,5-7' or 'all')"
+            )
+        out += list(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
+    return tuple(out)
+
+
+def _slug(spec: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-")[:40] or "policy"
+
+
+def _hwc(rgb: torch.Tensor) -> np.ndarray:
+    """Decoded (1, T, NCAM, 3, H, W) → (T, NCAM, H, W, 3) float32 numpy."""
+    return rgb[0].permute(0, 1, 3, 4, 2).cpu().numpy()
+
+
+def _vec(a) -> list[float]:
+    return [round(float(v), 5) for v in np.asarray(a, dtype=np.float64).reshape(-1)]
+
+
+def _write_media(
+    folder: Path, stem: str, panels: list[np.ndarray], grid_panels: list[np.ndarray], fps: float
+) -> dict:
+    files = {}
+    for ext in VIDEO_EXTS:
+        files[ext[1:]] = str(render.write_video(folder / f"{stem}{ext}", panels, fps=fps))
+    files["png"] = str(
+        render.write_png(folder / f"{stem}.png", render.grid(grid_panels, columns=len(grid_panels)))
+    )
+    return files
+
+
+def _tiles(ep: RealEpisode | None, f: int, rgb: np.ndarray, bev: np.ndarray) -> dict:
+    """frame_panel's image arguments: real frame f of ``ep`` (None = imagined) and decoded ones."""
+    if ep is None:
+        return {
+            "real_rgb": None,
+            "decoded_rgb": rgb,
+            "real_bev": None,
+            "decoded_bev": bev,
+            "imagined": True,
+        }
+    return {
+        "real_rgb": ep.rgb[f],
+        "decoded_rgb": rgb,
+        "real_bev": ep.bev[f],
+        "decoded_bev": bev,
+        "route": ep.route[f],
+    }
+
+
+def _pick(n: int, k: int) -> list[int]:
+    return sorted(set(np.linspace(0, n - 1, num=min(k, n)).round().astype(int).tolist()))
+
+
+class _Renderer:
+    """Holds the model, decoder and config for one ``run_decode`` call."""
+
+    def __init__(self, cfg: DecodeConfig, model, decoder, scripts: list[ActionScript]) -> None:
+        self.cfg, self.model, self.decoder, self.scripts = cfg, model, decoder, scripts
+
+    def decode(self, latents: torch.Tensor):
+        # a fixed seed per render: sampling decoders give the same video on every run
+        gen = torch.Generator().manual_seed(0)
+        return decode_latents(self.decoder, latents, steps=self.cfg.steps_diffusion, generator=gen)
+
+    def panel(self, **kw) -> np.ndarray:
+        return render.frame_panel(decoder_name=self.cfg.decoder, size=self.cfg.size, **kw)
+
+    def reconstruction(self, ep: RealEpisode, name: str, folder: Path) -> tuple[dict, list[dict]]:
+        cfg, start = self.cfg, self.cfg.start
+        n = ep.frames - start if cfg.frames is None else min(cfg.frames, ep.frames - start)
+        rollout = warm_up(self.model, ep, n, start)
+        t0 = time.perf_counter()
+        dec = self.decode(rollout.latents)
+        fps = n / max(time.perf_counter() - t0, 1e-9)
+        rgb, bev = _hwc(dec.rgb), dec.bev[0].cpu().numpy()
+        s = slice(start, start + n)
+        metrics = reconstruction_metrics(ep.rgb[s], rgb, ep.bev[s], bev, BEV_CLASSES)
+        metrics["decode_fps"] = fps
+        policy = rollout.actions[0].cpu().numpy()
+        trace, panels, cols = [], [], []
+        picks = set(_pick(n, cfg.grid_frames))
+        for t in range(n):
+            f = start + t
+            kw = _tiles(ep, f, rgb[t], bev[t])
+            panels.append(
+                self.panel(
+                    **kw,
+                    policy_action=policy[t],
+                    applied_action=ep.applied_action[f],
+                    caption=f"{name}  frame {f}  posterior reconstruction",
+                )
+            )
+            if t in picks:
+                cols.append(self.panel(**kw, layout="column", caption=f"frame {f}"))
+            trace.append(
+                {
+                    "frame": f,
+                    "policy": _vec(policy[t]),
+                    "applied": _vec(ep.applied_action[f]),
+                    "expert": _vec(ep.action[f]),
+                }
+            )
+        files = _write_media(folder, "reconstruction", panels, cols, cfg.fps)
+        return {"frames": [start, start + n - 1], "files": files, "metrics": metrics}, trace
+
+    def imagined(
+        self, ep: RealEpisode, name: str, folder: Path, i: int, script: ActionScript
+    ) -> dict:
+        cfg, start, w = self.cfg, self.cfg.start, self.cfg.warmup
+        if start + w > ep.frames:
+            raise WmgenError(
+                f"episode {name} has {ep.frames} frames: --start {start} + --warmup {w} does not "
+                "fit; "
+                "lower --start or --warmup"
+            )
+        warm = warm_up(self.model, ep, w, start)
+        im = imagine(self.model, warm.final, cfg.horizon, script)
+        dec = self.decode(torch.cat([warm.latents, im.latents], dim=1))
+        rgb, bev = _hwc(dec.rgb), dec.bev[0].cpu().numpy()
+        panels, cols, steps = [], [], []
+        picks = {w - 1} | {w + k for k in _pick(cfg.horizon, max(1, cfg.grid_frames - 1))}
+        warm_policy = warm.actions[0].cpu().numpy()
+        proposed, applied = im.policy_actions[0].cpu().numpy(), im.actions[0].cpu().numpy()
+        for t in range(w + cfg.horizon):
+            if t < w:
+                f = start + t
+                kw = _tiles(ep, f, rgb[t], bev[t])
+                act = {"policy_action": warm_policy[t], "applied_action": ep.applied_action[f]}
+                caption, short = f"{name}  frame {f}  warm-up (posterior)", f"real frame {f}"
+            else:
+                k = t - w
+                kw = _tiles(None, 0, rgb[t], bev[t])
+                act = {"policy_action": proposed[k], "applied_action": applied[k]}
+                mark = " (script)" if script.overrides(k) else ""
+                caption, short = f"{name}  imagined step {k}{mark}  {script.spec}", f"imagined {k}"
+                steps.append(
+                    {
+                        "step": k,
+                        "policy": _vec(proposed[k]),
+                        "applied": _vec(applied[k]),
+                        "scripted": script.overrides(k),
+                    }
+                )
+            panels.append(self.panel(**kw, **act, caption=caption))
+            if t in picks:
+                a = np.asarray(act["applied_action"], dtype=np.float64).reshape(-1)
+                short += f"  {a[0] * MAX_STEERING_DEG:+.0f} deg, acc {a[1]:+.1f}"
+                cols.append(self.panel(**kw, layout="column", caption=short))
+        files = _write_media(folder, f"imagine_{i:02d}_{_slug(script.spec)}", panels, cols, cfg.fps)
+        return {
+            "script": script.spec,
+            "warmup_frames": [start, start + w - 1],
+            "horizon": cfg.horizon,
+            "files": files,
+            "actions": steps,
+        }
+
+
+def _episodes(cfg: DecodeConfig, sensors: dict | None):
+    """(name, loader) pairs; recorded indices are checked before any work starts."""
+    if cfg.data is not None:
+        from wmgen.studio.episodes import index_ranges, recorded_drives
+
+        valid = [int(d["index"]) for d in recorded_drives(cfg.data)]
+        ids = cfg.episodes or tuple(valid)
+        bad = [i for i in ids if i not in set(valid)]
+        if bad:
+            raise WmgenError(
+                f"--episodes: drive(s) {bad} out of range; "
+                f"{cfg.data} holds drives {index_ranges(valid)}"
+            )
+        return [(f"drive_{i:04d}", lambda i=i: load_recorded(cfg.data, i)) for i in ids]
+    if sensors is None:
+        raise WmgenError(
+            f"{cfg.checkpoint}: the checkpoint has no sensor config; a fresh drive needs one"
+        )
+    frames = cfg.frames or 60
+    steps = cfg.start + max(frames, cfg.warmup + (cfg.horizon if cfg.imagine else 0))
+    return [
+        (
+            f"{cfg.scenario}_seed{cfg.seed}",
+            lambda: drive_fresh(
+                cfg.scenario, cfg.seed, steps, sensors, cfg.appearance, cfg.disturb
+            ),
+        )
+    ]
+
+
+def run_decode(cfg: DecodeConfig) -> dict:
+    """Render every episode of ``cfg`` (module docstring); returns the summary it writes."""
+    from tqdm import tqdm
+
+    from wmgen.training.checkpoint import load_model
+
+    model, meta = load_model(cfg.checkpoint)
+    scripts = [parse_action_script(s) for s in cfg.imagine]  # bad scripts fail before any work
+    if scripts:
+        require_prior(model, f"checkpoint {meta['path']}")
+    decoder = resolve_decoder(
+        model, cfg.decoder, cfg.decoder_checkpoint, model_checkpoint=meta["path"]
+    )
+    if cfg.scenario is not None:
+        from wmgen.sim.scenarios import get_scenario
+
+        get_scenario(cfg.scenario)
+    episodes = _episodes(cfg, meta.get("sensors"))
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    job = _Renderer(cfg, model, decoder, scripts)
+    rows = []
+    bar = tqdm(
+        total=len(episodes) * (1 + len(scripts)),
+        desc="decode",
+        unit="render",
+        disable=not cfg.progress,
+    )
+    try:
+        for name, load in episodes:
+            bar.set_postfix_str(name)
+            ep = load()
+            check_sensors(ep, meta.get("sensors"), f"checkpoint {meta['path']}")
+            check_model_shapes(ep, model)
+            if cfg.start >= ep.frames:
+                raise WmgenError(f"--start {cfg.start}: episode {name} has only {ep.frames} frames")
+            folder = out / name
+            folder.mkdir(parents=True, exist_ok=True)
+            recon, trace = job.reconstruction(ep, name, folder)
+            bar.update(1)
+            imagined = []
+            for i, script in enumerate(scripts, 1):
+                imagined.append(job.imagined(ep, name, folder, i, script))
+                bar.update(1)
+            atomic_write_json(
+                folder / "trace.json",
+                {
+                    "episode": name,
+                    "reconstruction": trace,
+                    "imagined": [
+                        {"script": r["script"], "steps": r.pop("actions")} for r in imagined
+                    ],
+                },
+            )
+            rows.append(
+                {
+                    "name": name,
+                    "source": ep.source,
+                    "scenario": ep.scenario,
+                    "seed": ep.seed,
+                    "appearance": ep.appearance,
+                    "episode_frames": ep.frames,
+                    "crashed": bool(ep.crashed.any()),
+                    "reconstruction": recon,
+                    "imagined": imagined,
+                    "trace": str(folder / "trace.json"),
+                }
+            )
+    finally:
+        bar.close()
+    summary = {
+        "checkpoint": meta["path"],
+        "mode": model.cfg.mode,
+        "decoder": cfg.decoder,
+        "decoder_checkpoint": cfg.decoder_checkpoint,
+        "config": asdict(cfg),
+        "metrics_mean": mean_metrics([r["reconstruction"]["metrics"] for r in rows]),
+        "episodes": rows,
+        "summary": str(out / "summary.json"),
+    }
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """A few human-readable lines of a summary."""
+    lines = []
+    for r in summary["episodes"]:
+        m = r["reconstruction"]["metrics"]
+        tc = m["temporal_consistency"]
+        lines.append(
+            f"{r['name']}: PSNR {m['psnr_db']:.2f} dB, SSIM {m['ssim']:.3f}, BEV mIoU "
+            f"{m['bev_miou']:.3f}, "
+            f"temporal {'n/a' if tc is None else f'{tc:.4f}'}, {m['decode_fps']:.0f} frames/s "
+            "decoded"
+        )
+        lines.append(f"  {r['reconstruction']['files']['webm']}")
+        lines += [f"  {im['files']['webm']}  ({im['script']})" for im in r["imagined"]]
+    lines.append(f"wrote {summary['summary']}")
+    return "\n".join(lines)
+
+
+__all__ = ["DecodeConfig", "format_summary", "parse_episode_ids", "run_decode"]

@@ -1,0 +1,132 @@
+"""Pick the decoder that renders a world model's latents, and decode with it.
+
+``resolve_decoder(model, name, checkpoint)``:
+
+* the model's own decoder name (``stylegan`` for every shipped checkpoint) without a
+  checkpoint folder = ``model.decoder``, the one trained jointly in the ELBO;
+* any registered name with a folder (``wmgen train-decoder`` writes one: ``decoder.json``
+  + ``decoder.safetensors``) = that decoder, loaded and checked against the model
+  (its latent size and output geometry must match);
+* a post-hoc decoder (e.g. ``diffusion``) without a folder is an error naming the flag.
+
+``decode_latents(decoder, latents, steps)`` returns ``DecodedFrames`` (rgb (B, T, NCAM,
+3, H, W) in [0, 1], bev_logits (B, T, C, Hb, Wb)); ``steps`` (sampling steps) reaches
+decoders whose ``decode`` takes it (diffusion) and is ignored by the others.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+from pathlib import Path
+
+import torch
+
+from wmgen.decoders.base import DecodedFrames, Decoder
+from wmgen.errors import WmgenError
+
+
+def registered_decoders() -> list[str]:
+    from wmgen.decoders.registry import DECODERS
+
+    return sorted(DECODERS)
+
+
+def resolve_decoder(
+    model,
+    name: str = "stylegan",
+    checkpoint: str | os.PathLike | None = None,
+    model_checkpoint: str | os.PathLike | None = None,
+) -> Decoder:
+    """The decoder called ``name`` for ``model`` (see the module docstring); eval mode.
+
+    ``checkpoint`` may be a decoder folder or a ``wmgen train-decoder`` run (resolved through
+    its latest.json). With ``model_checkpoint`` (the world model's folder) a decoder that
+    records the world model it was trained on (``world_model.json``) is checked to be
+    that one, weights and all.
+    """
+    names = registered_decoders()
+    if name not in names:
+        raise WmgenError(f"unknown decoder {name!r}; registered decoders: {', '.join(names)}")
+    if checkpoint is None:
+        if name == model.cfg.decoder:
+            return model.decoder.eval()
+        raise WmgenError(
+            f"decoder {name!r} is not part of this checkpoint (its jointly trained decoder is "
+            f"{model.cfg.decoder!r}); pass --decoder-checkpoint DIR, a folder written by "
+            f"`wmgen train-decoder --decoder {name}` for this world model"
+        )
+    from wmgen.decoders.registry import load_decoder
+    from wmgen.training.decoder_train import (
+        WORLD_MODEL_FILE,
+        check_decoder_for_model,
+        resolve_decoder_folder,
+    )
+
+    path = Path(checkpoint)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: decoder folder does not exist (--decoder-checkpoint)")
+    path = resolve_decoder_folder(path)
+    if model_checkpoint is not None and (path / WORLD_MODEL_FILE).is_file():
+        check_decoder_for_model(path, model_checkpoint)
+    decoder = load_decoder(path)
+    if decoder.name != name:
+        raise WmgenError(
+            f"{path}: holds a {decoder.name!r} decoder, not {name!r}; pass --decoder "
+            f"{decoder.name} "
+            "or another --decoder-checkpoint"
+        )
+    check_decoder_fits(decoder, model, str(path))
+    return decoder.eval()
+
+
+def check_decoder_fits(decoder: Decoder, model, where: str = "the decoder") -> None:
+    """WmgenError when a decoder was trained for another model (latent size or geometry)."""
+    spec, cfg = decoder.spec, model.cfg
+    if spec.latent_dim != cfg.latent_dim:
+        raise WmgenError(
+            f"{where}: decoder latent_dim {spec.latent_dim} does not match the world model's "
+            f"{cfg.latent_dim} (state {cfg.rssm.state_dim} + history {cfg.rssm.history_dim}); "
+            "it was trained on another checkpoint: retrain it with `wmgen train-decoder` on this "
+            "one"
+        )
+    want = (cfg.num_cameras, cfg.image_size, cfg.image_size, cfg.bev_size, cfg.bev_classes)
+    got = (spec.num_cameras, spec.image_height, spec.image_width, spec.bev_size, spec.bev_classes)
+    if want != got:
+        raise WmgenError(
+            f"{where}: decoder output (cameras, H, W, BEV size, classes) = {got}, the world model "
+            f"is built for {want}; retrain the decoder on this checkpoint"
+        )
+
+
+def _takes(decoder: Decoder, option: str) -> bool:
+    """Whether ``decoder.decode`` names ``option`` (the base's ``**options`` does not count)."""
+    try:
+        params = inspect.signature(decoder.decode).parameters
+    except (TypeError, ValueError):
+        return False
+    return option in params
+
+
+def decode_latents(
+    decoder: Decoder,
+    latents: torch.Tensor,
+    steps: int | None = None,
+    generator: torch.Generator | None = None,
+) -> DecodedFrames:
+    """Decode z (B, T, L) → ``DecodedFrames`` (rgb in [0, 1]). ``steps`` (sampling steps) and
+    ``generator`` (a seeded torch.Generator, for repeatable samples) reach only decoders whose
+    ``decode`` takes them (diffusion); deterministic decoders ignore them."""
+    if latents.ndim != 3 or latents.shape[-1] != decoder.spec.latent_dim:
+        raise WmgenError(
+            f"latents have shape {tuple(latents.shape)}, the decoder expects (B, T, "
+            f"{decoder.spec.latent_dim})"
+        )
+    options: dict = {}
+    if steps is not None and _takes(decoder, "steps"):
+        options["steps"] = int(steps)
+    if generator is not None and _takes(decoder, "generator"):
+        options["generator"] = generator
+    with torch.no_grad():
+        out = decoder.decode(latents, **options)
+    return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
