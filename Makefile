@@ -14,7 +14,7 @@ BIN         := $(VENV)/bin
 STAMP       := $(VENV)/.wmgen-installed
 DEMO_OUT    ?= out/demo
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench bench-decoders clean
 
 install: $(STAMP)
 
@@ -25,18 +25,14 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --disable-pip-version-check -c $(VENV)/constraints.txt -e ".[$(EXTRAS)]"
 	@touch $@
 
-# The main job, as far as it has landed: collect a small dataset with the privileged expert in
-# 2 worker processes, validate and summarise it, then drive the shipped world-model checkpoint
-# closed loop (from its own rendered sensors) with a 30° steering push, beside the expert.
+# The main job (`wmgen demo`): with the shipped checkpoints and the embedded simulator, drive
+# closed-loop routes with a 30° push (expert, BC, world model) and print the metrics table,
+# batch-decode an imagined counterfactual, write the safety report, then serve the viewer on
+# 127.0.0.1 (Ctrl-C stops it). `make demo DEMO_FLAGS=--no-serve` stops after the report;
+# DEMO_FLAGS=--tiny trains its own tiny models first (what CI runs, ~1 minute).
+DEMO_FLAGS ?=
 demo: install
-	$(BIN)/wmgen collect --out $(DEMO_OUT)/data --preset tiny --scenarios highway,roundabout,racetrack \
-		--episodes 6 --steps 80 --workers 2 --seed 0 --resume --rerun $(DEMO_OUT)/data.rrd
-	$(BIN)/wmgen info $(DEMO_OUT)/data
-	$(BIN)/wmgen eval --expert --scenarios highway,roundabout --seeds 1 --episodes 1 --steps 150 \
-		--disturb 30@50:3 --out $(DEMO_OUT)/expert.json --quiet > /dev/null
-	$(BIN)/wmgen eval --checkpoint checkpoints/small-wm --scenarios highway,roundabout --seeds 1 --episodes 1 \
-		--steps 150 --disturb 30@50:3 --out $(DEMO_OUT)/wm.json --quiet > /dev/null
-	$(BIN)/wmgen compare $(DEMO_OUT)/expert.json $(DEMO_OUT)/wm.json
+	$(BIN)/wmgen demo --out $(DEMO_OUT) $(DEMO_FLAGS)
 
 # pytest exits 5 when it collects no tests; that is not a failure of the suite.
 test: install
@@ -46,6 +42,12 @@ bench: install
 	$(BIN)/python benchmarks/bench_collect.py
 	$(BIN)/python benchmarks/bench_sensors.py
 	$(BIN)/python benchmarks/bench_expert.py
+
+# Decoder quality on held-out drives (seed 999, never used for training): benchmarks/results/decoders.*
+bench-decoders: install
+	$(BIN)/wmgen collect --out out/heldout-small --preset small --episodes 4 --steps 100 --seed 999 \
+		--workers 2 --resume --quiet
+	$(BIN)/python benchmarks/bench_decoders.py --checkpoint checkpoints/small-wm --data out/heldout-small
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -111,6 +111,9 @@ def parse_episode_ids(text: str) -> tuple[int, ...]:
 
 
 def _slug(spec: str) -> str:
+    """A file-name part for an action script; a negative angle keeps its sign as ``m``
+    (``push:-30@0-2`` -> ``push-m30-0-2``) so left and right pushes are told apart."""
+    spec = re.sub(r"(?<![0-9])-(?=[0-9])", "m", spec)
     return re.sub(r"[^A-Za-z0-9]+", "-", spec).strip("-")[:40] or "policy"
 
 

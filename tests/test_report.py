@@ -1,0 +1,250 @@
+"""``wmgen report`` end to end on the tiny checkpoint, the page opened in headless chromium,
+plus the decoded-BEV readings (lane pose, collisions) on hand-made rasters."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import re
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wmgen.cli import main
+from wmgen.report import analysis
+
+SECTIONS = ("summary", "drives", "reconstruction", "surprise", "counterfactuals", "collisions", "closed_loop",
+            "provenance")
+SMALL = ["--scenarios", "highway", "--seeds", "1", "--steps", "20", "--warmup", "6", "--horizon", "8",
+         "--real-steps", "16", "--eval-steps", "16", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def tiny_report(tiny_checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "tiny.html"
+    assert main(["report", "--checkpoint", str(tiny_checkpoint), "--out", str(out), *SMALL]) == 0
+    return out, json.loads(out.with_suffix(".json").read_text())
+
+
+class _Collect(HTMLParser):
+    """Every tag's attributes, and the text of every span carrying data-key."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tags: list[tuple[str, dict]] = []
+        self.nums: list[dict] = []
+        self._open: dict | None = None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.tags.append((tag, a))
+        if tag == "span" and "data-key" in a:
+            self._open = {"key": a["data-key"], "scale": float(a["data-scale"]), "text": ""}
+
+    def handle_data(self, data):
+        if self._open is not None:
+            self._open["text"] += data
+
+    def handle_endtag(self, tag):
+        if tag == "span" and self._open is not None:
+            self.nums.append(self._open)
+            self._open = None
+
+
+def _parse(path: Path) -> _Collect:
+    p = _Collect()
+    p.feed(path.read_text())
+    return p
+
+
+def _lookup(report: dict, key: str):
+    cur = report
+    for part in key.split("."):
+        cur = cur[int(part)] if isinstance(cur, list) else cur[part]
+    return cur
+
+
+def test_report_has_every_section_and_a_summary(tiny_report):
+    html, report = tiny_report
+    assert report["format"] == "wmgen-report-v1" and report["mode"] == "wm"
+    ids = [a.get("id") for t, a in _parse(html).tags if t == "section"]
+    assert ids == list(SECTIONS)  # the summary opens the page
+    for sid in SECTIONS[2:]:
+        sec = report["sections"][sid]
+        assert sec["available"], sid
+        assert sec["method"].endswith(".") and len(sec["method"]) > 40
+    flags = sum(len(s["flags"]) for s in report["sections"].values())
+    assert report["summary"]["flags"] == flags == len(report["summary"]["findings"])
+    assert {d["appearance"] for d in report["drives"]} == {"clear", "night", "dense_fog"}
+    assert set(report["sections"]["surprise"]["thresholds"]) == {"kl_sigma", "kl_threshold"}
+    cf = report["sections"]["counterfactuals"]
+    assert [r["push"] for r in cf["rows"]] == ["hold", "left", "right", "brake"]
+    assert all(len(r["lateral_m"]) == 8 for r in cf["rows"])  # one reading per imagined step
+    assert report["sections"]["closed_loop"]["agents"][0]["kind"] == "wm"
+    assert report["sections"]["provenance"]["provenance"]["wmgen_version"]
+
+
+def test_numbers_on_the_page_equal_report_json(tiny_report):
+    html, report = tiny_report
+    nums = _parse(html).nums
+    assert len(nums) > 60
+    keys = {n["key"] for n in nums}
+    assert {"summary.headline.psnr_mean_db", "sections.surprise.thresholds.kl_threshold",
+            "sections.reconstruction.miou_mean", "sections.counterfactuals.imagined_recovered"} <= keys
+    for n in nums:
+        value, text = _lookup(report, n["key"]), n["text"]
+        if value is None:
+            assert text == "–", n
+        elif isinstance(value, bool):
+            assert text == ("yes" if value else "no"), n
+        else:
+            shown = float(text)
+            digits = len(text.split(".")[1]) if "." in text else 0
+            assert math.isclose(shown, value * n["scale"], abs_tol=0.5 * 10**-digits + 1e-9), n
+
+
+def test_page_is_self_contained(tiny_report):
+    html, _ = tiny_report
+    text = html.read_text()
+    refs = [a[k] for _, a in _parse(html).tags for k in ("src", "href") if k in a]
+    assert refs, "the page embeds media"
+    for ref in refs:
+        assert ref.startswith(("data:image/png;base64,", "data:video/webm;base64,", "#")), ref[:60]
+    assert not re.search(r"https?://|<link|<script|@import|url\(", text)
+
+
+def test_videos_are_webm_that_decode(tiny_report, tmp_path):
+    import cv2
+
+    html, _ = tiny_report
+    uris = [a["src"] for t, a in _parse(html).tags if t == "source"]
+    assert len(uris) == 4  # one per push
+    clip = tmp_path / "clip.webm"
+    clip.write_bytes(base64.b64decode(uris[1].split(",", 1)[1]))
+    cap = cv2.VideoCapture(str(clip))
+    frames = 0
+    while cap.read()[0]:
+        frames += 1
+    assert frames == 8  # the horizon
+
+
+def test_page_opens_in_headless_chromium(tiny_report):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (python) is not installed")
+    if not Path("/usr/bin/chromium").exists():
+        pytest.skip("no chromium at /usr/bin/chromium")
+    html, _ = tiny_report
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=["--no-sandbox", "--disable-gpu"])
+        try:
+            page = browser.new_page()
+            requests = []
+            page.on("request", lambda r: requests.append(r.url))
+            page.goto(html.resolve().as_uri())
+            page.wait_for_function("() => Array.from(document.images).every(i => i.complete)", timeout=20_000)
+            for sid in SECTIONS:
+                assert page.locator(f"section#{sid} h2").count() == 1, sid
+            imgs = page.evaluate("() => Array.from(document.images).map(i => i.naturalWidth)")
+            assert len(imgs) >= 6 and all(w > 0 for w in imgs)
+            page.wait_for_function(
+                "() => Array.from(document.querySelectorAll('video')).every(v => v.readyState >= 1)", timeout=20_000)
+            vids = page.evaluate("""() => Array.from(document.querySelectorAll('video')).map(v => ({
+                play: v.canPlayType('video/webm'), dur: v.duration, w: v.videoWidth, err: v.error && v.error.code}))""")
+            assert len(vids) == 4
+            for v in vids:
+                assert v["play"] in ("maybe", "probably") and v["err"] is None and v["dur"] > 0 and v["w"] > 0
+            assert all(u.startswith(("file://", "data:")) for u in requests), requests
+        finally:
+            browser.close()
+
+
+def test_bc_checkpoint_says_there_is_no_prior(tiny_dataset, tmp_path):
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    run = tmp_path / "bc"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny", mode="bc", steps=1, batch_size=1,
+                      window=4, progress=False))
+    out = tmp_path / "bc.html"
+    args = ["--scenarios", "highway", "--seeds", "1", "--steps", "12", "--warmup", "4", "--no-eval", "--quiet"]
+    assert main(["report", "--checkpoint", str(run), "--out", str(out), *args]) == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    for sid in ("surprise", "counterfactuals", "collisions"):
+        sec = report["sections"][sid]
+        assert not sec["available"] and "no prior" in sec["note"]
+    assert report["sections"]["reconstruction"]["available"]
+    assert "no prior" in out.read_text()
+
+
+def test_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
+    assert main(["report", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r.pdf")]) == 2
+    assert "--out must be an .html file" in capsys.readouterr().err
+    missing = tmp_path / "nope.json"
+    assert main(["report", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r.html"),
+                 "--results", str(missing)]) == 2
+    assert f"--results {missing}: file not found" in capsys.readouterr().err
+    assert main(["report", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "r.html")]) == 2
+    assert "not a wmgen checkpoint" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- decoded-BEV readings
+
+
+def _lane_raster(size=64, res=0.5, ego_row=0.75, offset_m=0.0, heading_deg=0.0, markings=True):
+    """A straight 3-lane road (4 m lanes) whose middle lane centre sits offset_m right of the ego
+    (so the ego is offset_m left of it) and turned heading_deg relative to the ego."""
+    bev = np.zeros((size, size), np.uint8)
+    r_ego, c_ego = ego_row * size, size / 2.0
+    tan = math.tan(math.radians(heading_deg))
+    for r in range(size):
+        ahead_m = (r_ego - (r + 0.5)) * res
+        centre_m = offset_m - ahead_m * tan  # lane centre, metres right of the ego column
+        cols = (np.arange(size) + 0.5 - c_ego) * res - centre_m  # metres right of the lane centre
+        bev[r][np.abs(cols) < 6.0] = analysis.ROAD
+        if markings:
+            for edge in (-6.0, -2.0, 2.0, 6.0):
+                bev[r][np.abs(cols - edge) < 0.5 * res + 1e-9] = analysis.MARKING
+    ego = (np.abs(np.arange(size)[None] + 0.5 - c_ego) < 1.0 / res) & \
+          (np.abs(np.arange(size)[:, None] + 0.5 - r_ego) < 2.5 / res)
+    bev[ego] = analysis.EGO
+    return bev
+
+
+@pytest.mark.parametrize("offset,heading", [(0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 10.0), (0.5, -8.0)])
+def test_lane_pose_reads_offset_and_heading(offset, heading):
+    p = analysis.lane_pose(_lane_raster(offset_m=offset, heading_deg=heading), 0.5, 0.75)
+    assert p is not None and p.basis == "lane"
+    assert abs(p.lateral_m - offset) <= 0.3  # half a pixel of raster quantisation
+    assert abs(p.heading_deg + heading) <= 2.0  # lane turned right of the ego = ego turned left of it
+
+
+def test_lane_pose_falls_back_to_road_edges_and_gives_up_without_road():
+    p = analysis.lane_pose(_lane_raster(offset_m=1.0, markings=False), 0.5, 0.75)
+    assert p is not None and p.basis == "road" and abs(p.lateral_m - 1.0) <= 0.3
+    assert abs(p.half_width_m - 6.0) <= 0.5
+    assert analysis.lane_pose(np.full((64, 64), analysis.OFF_ROAD, np.uint8), 0.5, 0.75) is None
+
+
+def test_collision_overlap_and_imagined_recovery():
+    real = _lane_raster()
+    foot = analysis.ego_footprint(real)
+    assert foot.sum() > 0 and analysis.collision_overlap(real, foot) == 0.0
+    hit = real.copy()
+    hit[foot] = analysis.VEHICLE
+    assert analysis.collision_overlap(hit, foot) == 1.0
+    poses = [analysis.lane_pose(_lane_raster(offset_m=o), 0.5, 0.75) for o in (0.0, 1.5, 1.0, 0.2, 0.1)]
+    ok = analysis.recovery_in_imagination(poses, [False] * 5, 1, 0.75, 5.0)
+    assert ok["recovered"] and ok["steps_to_recover"] == 2 and ok["peak_lateral_m"] >= 1.2
+    crash = analysis.recovery_in_imagination(poses, [False, False, True, False, False], 1, 0.75, 5.0)
+    assert crash["recovered"] is False and crash["predicted_collision_step"] == 2
+    blind = analysis.recovery_in_imagination([None] * 5, [False] * 5, 1, 0.75, 5.0)
+    assert blind["recovered"] is None and blind["lane_visible_steps"] == 0
+
+
+def test_report_png_for_docs_is_small():
+    png = Path(__file__).resolve().parent.parent / "docs" / "report.png"
+    if not png.exists():
+        pytest.skip("docs/report.png is not there (docs/report.md says how to make it)")
+    assert png.stat().st_size < 300_000

@@ -1,0 +1,233 @@
+"""Counterfactual pushes in imagination beside the same pushes in the simulator, and
+predicted collisions in imagined futures.
+
+Imagination: the posterior warms up on the first ``warmup`` real frames of a held-out
+drive; the prior then rolls ``horizon`` steps forward under a push (``core.PUSH_SCRIPTS``:
+30° left or right for 3 steps, full braking for 6, or none) followed by the policy; every
+imagined latent is decoded and the decoded BEV is read with ``analysis.lane_pose`` (lateral
+offset and heading in the lane) and ``analysis.collision_overlap`` (vehicle pixels in the
+ego footprint).
+
+Reality: the checkpoint's own policy drives the same scenario and seed closed-loop with the
+eval runner's ``run_drive``, the same push applied at frame ``warmup``; the runner's
+recovery metric (back within 0.5 m / 5° of a lane centre within 5 s, no crash) is reported.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from wmgen.report import analysis
+from wmgen.report.sections import _r, _section, _unavailable
+
+PUSHES = ("hold", "left", "right", "brake")
+REAL_DISTURB = {"left": "30@{t}:3", "right": "-30@{t}:3"}
+BRAKE_FRAMES = 6
+PUSH_EFFECT_MIN = 0.01  # a push changing fewer decoded BEV pixels than this (vs. no push) is flagged
+
+
+class _BrakingAgent:
+    """Wraps a closed-loop agent: full braking (acceleration -1) for ``frames`` frames
+    from ``start``, steering the agent's own (the disturbance module overrides steering only)."""
+
+    needs_sensors = True
+
+    def __init__(self, inner, start: int, frames: int) -> None:
+        self.inner, self.start, self.frames, self.t = inner, start, frames, 0
+        self.name = inner.name
+
+    def reset(self, world) -> None:
+        self.inner.reset(world)
+        self.t = 0
+
+    def act(self, world, scene, obs) -> np.ndarray:
+        a = np.array(self.inner.act(world, scene, obs), dtype=np.float32)
+        if self.start <= self.t < self.start + self.frames:
+            a[1] = -1.0
+        self.t += 1
+        return a
+
+    def applied(self, action) -> None:
+        self.inner.applied(action)
+
+
+def _state_after(view, t: int):
+    """The latent state after real frame t of a filtered drive (what imagination starts from)."""
+    from wmgen.model.world_model import LatentState
+
+    r = view.rollout
+    if t + 1 >= r.states.shape[1]:
+        return r.final
+    return LatentState(history=r.histories[:, t + 1], state=r.states[:, t], action=r.actions[:, t])
+
+
+def _imagine(ctx, view, t: int, push: str) -> dict:
+    """One imagined rollout from after real frame t under ``push``: decoded frames + readings."""
+    from wmgen.report import core
+    from wmgen.report.media import to_uint8_images
+
+    rollout = core.imagine(ctx.model, _state_after(view, t), ctx.cfg.horizon, core.PUSH_SCRIPTS[push])
+    dec = core.decode_latents(ctx.decoder, rollout.latents)
+    bev = dec.bev[0].numpy()  # (H, Hb, Wb)
+    res, ego_row = ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row
+    footprint = analysis.ego_footprint(view.ep.bev[t])
+    overlap = [analysis.collision_overlap(b, footprint) for b in bev]
+    return {
+        "rgb": to_uint8_images(dec.rgb[0, :, 0].numpy()), "bev": bev,
+        "poses": [analysis.lane_pose(b, res, ego_row) for b in bev],
+        "overlap": overlap, "collided": [o >= analysis.COLLISION_OVERLAP for o in overlap],
+        "actions": rollout.actions[0].numpy(),
+    }
+
+
+def _real_drive(ctx, agent, view, push: str) -> dict:
+    from wmgen.eval.runner import run_drive
+
+    cfg = ctx.cfg
+    entry = {"group": 0, "scenario": view.ep.scenario, "seed": int(view.ep.seed), "appearance": view.ep.appearance}
+    if push == "brake":
+        d = run_drive(_BrakingAgent(agent, cfg.warmup, BRAKE_FRAMES), entry, cfg.real_steps, "", agent.sensors)
+    else:
+        disturb = REAL_DISTURB[push].format(t=cfg.warmup) if push in REAL_DISTURB else ""
+        d = run_drive(agent, entry, cfg.real_steps, disturb, agent.sensors)
+    out = {"frames": d["frames"], "end": d["end"], "crashed": bool(d["crashed"]), "off_road": bool(d["off_road"]),
+           "recovered": None, "peak_deviation_m": None, "steps_to_recover": None}
+    if d["pushes"]:
+        p = d["pushes"][0]
+        out.update(recovered=bool(p["recovered"]), peak_deviation_m=_r(p["peak_deviation_m"], 3),
+                   steps_to_recover=p["steps_to_recover"])
+    elif push in ("hold", "brake"):
+        out["recovered"] = not (d["crashed"] or d["off_road"])  # nothing to recover from: no failure
+    return out
+
+
+def _clip(im: dict, push_steps: int) -> np.ndarray:
+    from wmgen.report.media import even, imagined_panel
+
+    return np.stack([even(imagined_panel(im["rgb"][k], im["bev"][k], marker=k < push_steps or im["collided"][k]))
+                     for k in range(len(im["rgb"]))])
+
+
+def counterfactuals(ctx) -> tuple[dict, dict]:
+    from wmgen.eval.agents import ModelAgent
+    from wmgen.eval.metrics import RECOVER_HEADING_DEG, RECOVER_LATERAL_M
+    from wmgen.report import core, plots
+
+    cfg = ctx.cfg
+    method = (f"From the latent state after {cfg.warmup} real frames the prior imagines {cfg.horizon} steps under "
+              "each push (30° left/right for 3 steps, full braking for 6, or none) and the policy after it; "
+              "recovery in imagination = the decoded BEV puts the ego back within "
+              f"{RECOVER_LATERAL_M:g} m (+ half a BEV pixel) and {RECOVER_HEADING_DEG:g}° of a lane centre with no "
+              "predicted collision, "
+              + analysis.LANE_METHOD + " The simulator column drives the same scenario and seed with this "
+              f"checkpoint's policy and the same push at frame {cfg.warmup} (wmgen eval's recovery rule); a push "
+              "that changes almost no decoded BEV pixel against no push is flagged.")
+    title = "Counterfactuals: pushes in imagination and in the simulator"
+    if not ctx.has_prior:
+        return _unavailable("counterfactuals", title, method,
+                            f"This is a behaviour-cloning (mode {ctx.model.cfg.mode!r}) checkpoint: it has no prior, "
+                            "so it cannot imagine; only the closed-loop section shows how it reacts to pushes.")
+    # the raster quantises the lane centre to half a pixel: widen the lateral limit by that much
+    lat_limit = RECOVER_LATERAL_M + 0.5 * ctx.sensors.bev.resolution
+    sec = _section("counterfactuals", title, method, thresholds={
+        "recover_lateral_m": lat_limit, "recover_heading_deg": RECOVER_HEADING_DEG,
+        "collision_overlap": analysis.COLLISION_OVERLAP, "push_effect_min": PUSH_EFFECT_MIN})
+    agent = ModelAgent(cfg.checkpoint)
+    seen, rows, videos, curves, imagined = set(), [], [], {}, []
+    for v in ctx.train_views:
+        if v.ep.scenario in seen or v.ep.seed is None:
+            continue  # one drive per scenario
+        seen.add(v.ep.scenario)
+        t = cfg.warmup - 1
+        start_pose = analysis.lane_pose(v.ep.bev[t], ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row)
+        hold = None
+        for push in PUSHES:  # "hold" first: the other pushes are compared with it
+            im = _imagine(ctx, v, t, push)
+            hold = hold or im
+            imagined.append((f"{v.name} / {push}", v, t, im))
+            rec = analysis.recovery_in_imagination(im["poses"], im["collided"], core.PUSH_STEPS[push],
+                                                   lat_limit, RECOVER_HEADING_DEG)
+            # how much the push changes the imagined future at all (vs. no push)
+            rec["bev_changed"] = _r(float((im["bev"] != hold["bev"]).mean()), 4)
+            rec["rgb_changed"] = _r(float(np.abs(im["rgb"].astype(np.int16) - hold["rgb"]).mean()), 3)
+            real = _real_drive(ctx, agent, v, push)
+            row = {"drive": v.name, "push": push, "imagined": rec, "real": real,
+                   "lateral_m": [_r(p.lateral_m, 3) if p else None for p in im["poses"]],
+                   "heading_deg": [_r(p.heading_deg, 2) if p else None for p in im["poses"]],
+                   "start_lane_real_bev": None if start_pose is None else
+                   {"lateral_m": _r(start_pose.lateral_m, 3), "heading_deg": _r(start_pose.heading_deg, 2)}}
+            rows.append(row)
+            curves[f"{v.ep.scenario} {push}"] = np.array([np.nan if x is None else x for x in row["lateral_m"]])
+            videos.append({"uri": core.webm_data_uri(_clip(im, core.PUSH_STEPS[push])),
+                           "caption": f"{v.name}: imagined, push {push} (red frame: push active or collision "
+                                      "predicted); decoded camera | decoded BEV"})
+            ignored = push != "hold" and rec["bev_changed"] < PUSH_EFFECT_MIN
+            if ignored:
+                # nothing moved, so "recovered" would only mean "never left the lane in imagination"
+                rec.update(recovered=None, steps_to_recover=None, ignored_push=True)
+                sec["flags"].append(f"{v.name}, push {push}: imagination ignores the push "
+                                    f"({100 * rec['bev_changed']:.2f} % of decoded BEV pixels differ from no push; "
+                                    f"in the simulator: {real['end']})")
+            elif push != "hold" and rec["recovered"] is False:
+                sec["flags"].append(f"{v.name}, push {push}: no recovery in imagination")
+            elif push != "hold" and rec["recovered"] is None:
+                sec["flags"].append(f"{v.name}, push {push}: recovery unknown — no lane visible in the decoded BEV")
+            if rec["recovered"] and (real["crashed"] or real["recovered"] is False):
+                sec["flags"].append(f"{v.name}, push {push}: imagination recovers but the simulator does not "
+                                    f"({real['end']}) — the model is over-confident here")
+    ctx.imagined = imagined
+    pushed = [r for r in rows if r["push"] in ("left", "right")]
+    sec["rows"] = rows
+    sec["pushes_total"] = len(pushed)
+    sec["imagined_recovered"] = sum(bool(r["imagined"]["recovered"]) for r in pushed)
+    sec["real_recovered"] = sum(bool(r["real"]["recovered"]) for r in pushed)
+    plot = plots.line_plot(curves, "imagined step (0.1 s)", "lateral offset [m]",
+                           "Imagined lateral offset in the lane (decoded BEV)",
+                           hline=(lat_limit, f"±{lat_limit:g} m"), symmetric=True)
+    return sec, {"videos": videos, "plots": [{"uri": plot, "caption": "lateral offset per imagined step"}]}
+
+
+def collisions(ctx) -> tuple[dict, dict]:
+    from wmgen.report import core
+    from wmgen.report.media import even, imagined_panel
+
+    cfg = ctx.cfg
+    method = ("Every imagined future (the counterfactuals above, plus the policy imagined from every "
+              f"{cfg.collision_stride}th real frame of each drive) is decoded, and a collision is predicted at the "
+              f"first step where at least {100 * analysis.COLLISION_OVERLAP:.0f} % of the ego's footprint (its box "
+              "in the real BEV raster) is decoded as class vehicle (unreliable when the decoder does so already for the "
+              "real start frame).")
+    title = "Predicted collisions in imagined futures"
+    if not ctx.has_prior:
+        return _unavailable("collisions", title, method,
+                            f"This is a behaviour-cloning (mode {ctx.model.cfg.mode!r}) checkpoint: it has no prior, "
+                            "so it imagines no futures to check for collisions.")
+    imagined = list(ctx.imagined)
+    for v in ctx.train_views:
+        for t in range(cfg.warmup - 1, v.ep.frames - 1, cfg.collision_stride):
+            imagined.append((f"{v.name} / policy from frame {t}", v, t, _imagine(ctx, v, t, "hold")))
+    sec = _section("collisions", title, method, thresholds={"collision_overlap": analysis.COLLISION_OVERLAP},
+                   rollouts=len(imagined))
+    events, images = [], []
+    for name, v, t, im in imagined:
+        k = next((i for i, c in enumerate(im["collided"]) if c), None)
+        if k is None:
+            continue
+        # a decoder that paints a vehicle over the ego even when reconstructing the real start
+        # frame says nothing about the future: such events are kept but marked unreliable
+        base = analysis.collision_overlap(v.dec_bev[t], analysis.ego_footprint(v.ep.bev[t]))
+        reliable = base < analysis.COLLISION_OVERLAP
+        events.append({"rollout": name, "start_frame": int(t), "step": int(k), "time_s": _r(0.1 * (k + 1), 2),
+                       "overlap": _r(im["overlap"][k], 3), "start_overlap": _r(base, 3), "reliable": reliable})
+        what = "collision predicted" if reliable else "collision decoded (unreliable: the decoder also puts a " \
+            f"vehicle on the ego in the real start frame, {100 * base:.0f} %)"
+        sec["flags"].append(f"{name}: {what} {0.1 * (k + 1):.1f} s ahead "
+                            f"({100 * im['overlap'][k]:.0f} % of the ego footprint is a vehicle)")
+        ks = sorted({max(0, k - 2), k})
+        strip = np.concatenate([even(imagined_panel(im["rgb"][i], im["bev"][i], marker=i == k)) for i in ks], axis=0)
+        images.append({"uri": core.png_data_uri(strip),
+                       "caption": f"{name}: imagined steps {', '.join(map(str, ks))} (red: predicted collision)"})
+    sec["events"] = events
+    sec["predicted"] = sum(e["reliable"] for e in events)
+    sec["unreliable"] = len(events) - sec["predicted"]
+    return sec, {"images": images}

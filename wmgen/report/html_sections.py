@@ -1,0 +1,114 @@
+"""The tables of each report section (one function per section id), numbers via ``Page.num``
+so each carries its report.json path."""
+
+from __future__ import annotations
+
+import re
+import time
+
+from wmgen.report.html import _table, esc
+
+
+def reconstruction(sec: dict, page) -> str:
+    p = "sections.reconstruction"
+    text = (f"<p>Training-appearance drives: mean PSNR {page.num(p + '.psnr_mean_db', 2, unit=' dB')}, "
+            f"mean BEV mIoU {page.num(p + '.miou_mean', 3)}; {page.num(p + '.frames_below_psnr')} of "
+            f"{page.num(p + '.frames_total')} frames below the PSNR threshold.</p>")
+    rows = [[esc(r["drive"]), page.num(f"{p}.drives.{i}.heldout_appearance"), page.num(f"{p}.drives.{i}.frames"),
+             page.num(f"{p}.drives.{i}.psnr_mean_db", 2), page.num(f"{p}.drives.{i}.psnr_min_db", 2),
+             page.num(f"{p}.drives.{i}.miou_mean", 3), page.num(f"{p}.drives.{i}.frames_below_psnr")]
+            for i, r in enumerate(sec["drives"])]
+    drives = _table(["drive", "held-out appearance", "frames", "PSNR mean dB", "PSNR min dB", "mIoU",
+                     "frames < threshold"], rows)
+    classes = _table(["class"] + list(sec["class_iou"]),
+                     [["IoU"] + [page.num(f"{p}.class_iou.{c}", 3) for c in sec["class_iou"]]])
+    return (text + drives + "<h3>Per-class BEV IoU (training appearances)</h3>" + classes
+            + "<h3>Frames: real camera | decoded camera | real BEV (route tinted) | decoded BEV</h3>")
+
+
+def surprise(sec: dict, page) -> str:
+    p = "sections.surprise"
+    text = (f"<p>Training-appearance frames: KL {page.num(p + '.train_kl_mean', 3)} ± "
+            f"{page.num(p + '.train_kl_std', 3)} nats; threshold {page.num(p + '.thresholds.kl_threshold', 3)}; "
+            f"{page.num(p + '.frames_above')} of {page.num(p + '.frames_total')} frames above it.</p>")
+    apps = _table(["appearance", "held out", "frames", "mean KL", "frames above"],
+                  [[esc(r["appearance"]), page.num(f"{p}.per_appearance.{i}.heldout"),
+                    page.num(f"{p}.per_appearance.{i}.frames"), page.num(f"{p}.per_appearance.{i}.kl_mean", 3),
+                    page.num(f"{p}.per_appearance.{i}.frames_above")] for i, r in enumerate(sec["per_appearance"])])
+    top = _table(["drive", "frame", "KL", "above threshold"],
+                 [[esc(r["drive"]), page.num(f"{p}.top_frames.{i}.frame"), page.num(f"{p}.top_frames.{i}.kl", 3),
+                   page.num(f"{p}.top_frames.{i}.above")] for i, r in enumerate(sec["top_frames"])])
+    return (text + "<h3>Mean KL per appearance</h3>" + apps + "<h3>Most surprising frames</h3>" + top
+            + "<p>real camera | decoded camera | real BEV | decoded BEV</p>")
+
+
+def counterfactuals(sec: dict, page) -> str:
+    p = "sections.counterfactuals"
+    text = (f"<p>Left/right pushes recovered: {page.num(p + '.imagined_recovered')} of "
+            f"{page.num(p + '.pushes_total')} in imagination, {page.num(p + '.real_recovered')} of "
+            f"{page.num(p + '.pushes_total')} in the simulator. Reality drives from frame 0 with the policy, "
+            "imagination starts from the expert's drive after the warm-up: the two start from near, not "
+            "identical, states.</p>")
+    rows = []
+    for i, r in enumerate(sec["rows"]):
+        q = f"{p}.rows.{i}"
+        rows.append([esc(r["drive"]), esc(r["push"]), page.num(f"{q}.imagined.bev_changed", 1, 100.0, " %"),
+                     esc(r["imagined"]["basis"] or "–"), page.num(f"{q}.imagined.recovered"),
+                     page.num(f"{q}.imagined.steps_to_recover"), page.num(f"{q}.imagined.peak_lateral_m", 2),
+                     page.num(f"{q}.imagined.predicted_collision_step"), page.num(f"{q}.imagined.lane_visible_steps"),
+                     page.num(f"{q}.real.recovered"), page.num(f"{q}.real.crashed"),
+                     page.num(f"{q}.real.peak_deviation_m", 2), esc(r["real"]["end"])])
+    table = _table(["drive", "push", "BEV changed vs no push", "lane read from", "imagined: recovered", "steps to recover", "peak |lateral| m",
+                    "collision step", "lane visible steps", "simulator: recovered", "crashed",
+                    "peak deviation m", "end"], rows)
+    return text + table
+
+
+def collisions(sec: dict, page) -> str:
+    p = "sections.collisions"
+    text = (f"<p>{page.num(p + '.rollouts')} imagined rollouts checked: {page.num(p + '.predicted')} with a "
+            f"predicted collision, {page.num(p + '.unreliable')} more where the decoder paints a vehicle on the "
+            "ego even in the real start frame.</p>")
+    if not sec["events"]:
+        return text
+    rows = [[esc(e["rollout"]), page.num(f"{p}.events.{i}.step"), page.num(f"{p}.events.{i}.time_s", 1),
+             page.num(f"{p}.events.{i}.overlap", 0, scale=100.0, unit=" %"),
+             page.num(f"{p}.events.{i}.start_overlap", 0, scale=100.0, unit=" %"),
+             page.num(f"{p}.events.{i}.reliable")] for i, e in enumerate(sec["events"])]
+    return text + _table(["rollout", "imagined step", "time ahead s", "ego footprint covered",
+                          "covered in real start frame", "reliable"], rows)
+
+
+def _digits(fmt: str) -> int:
+    m = re.search(r"\.(\d+)f", fmt)
+    return int(m.group(1)) if m else 2
+
+
+def closed_loop(sec: dict, page) -> str:
+    p = "sections.closed_loop"
+    head = ["metric"] + [a["label"] for a in sec["agents"]]
+    rows = []
+    for row in sec["rows"]:
+        cells = [esc(row["label"])]
+        for i, a in enumerate(sec["agents"]):
+            if row["key"] not in a["summary"]:
+                cells.append("–")
+                continue
+            q, d, s = f"{p}.agents.{i}.summary.{row['key']}", _digits(row["format"]), row["scale"]
+            cells.append(f"{page.num(q + '.mean', d, s)} ± {page.num(q + '.std', d, s)}")
+        rows.append(cells)
+    settings = "".join(f"<li>{esc(a['label'])}: {esc(a['setting'])}</li>" for a in sec["agents"])
+    return f"<p>From {esc(sec['source'])}.</p>" + _table(head, rows) + f"<ul>{settings}</ul>"
+
+
+def provenance(sec: dict, page) -> str:
+    p = "sections.provenance"
+    prov = sec["provenance"]
+    rows = [["checkpoint", esc(sec["checkpoint"])]]
+    for k, v in prov.items():
+        if k == "created_unix" and isinstance(v, (int, float)):
+            v = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(v))
+        rows.append([esc(k), esc(v)])
+    model = [[esc(k), page.num(f"{p}.model.{k}") if isinstance(v, (int, float)) else esc(v)]
+             for k, v in sec["model"].items()]
+    return _table(["field", "value"], rows) + "<h3>Model</h3>" + _table(["field", "value"], model)
