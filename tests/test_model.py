@@ -91,9 +91,11 @@ def test_world_model_shapes(ncam):
     assert set(terms) >= {"rgb", "bev", "action", "kl", "kl_raw"} and torch.isfinite(total)
 
 
-def _policy_grad_from_kl(mode: str) -> float:
+def _policy_grad_from_kl(mode: str, **loss) -> float:
+    from wmgen.model.world_model import LossConfig
+
     torch.manual_seed(0)
-    model = WorldModel(tiny_config(mode=mode, switch_prob=0.0))
+    model = WorldModel(tiny_config(mode=mode, switch_prob=0.0, loss=LossConfig(**loss)))
     _, terms = model.loss(fake_batch())
     if "kl" not in terms:
         return 0.0
@@ -105,6 +107,15 @@ def _policy_grad_from_kl(mode: str) -> float:
 def test_kl_gradient_reaches_policy_only_in_wm_mode():
     assert _policy_grad_from_kl("wm") > 0.0
     assert _policy_grad_from_kl("bc") == 0.0
+
+
+def test_policy_kl_grad_scales_the_kl_gradient_into_the_policy():
+    full = _policy_grad_from_kl("wm")
+    assert _policy_grad_from_kl("wm", policy_kl_grad=0.0) == 0.0
+    # the forward pass is unchanged, so the gradient is exactly scaled (up to float rounding)
+    assert abs(_policy_grad_from_kl("wm", policy_kl_grad=0.25) - 0.25 * full) < 1e-4 * full
+    with pytest.raises(ValueError, match="policy_kl_grad"):
+        _policy_grad_from_kl("wm", policy_kl_grad=1.5)
 
 
 def test_bc_mode_is_deterministic_and_has_no_kl():

@@ -53,6 +53,13 @@ class LossConfig:
     # The same floor on the dynamics term would cut the KL's gradient to the prior — and through
     # a_{t-1} to the policy, the paper's recovery signal — whenever KL < free nats; so it is 0.
     free_nats_dyn: float = 0.0
+    # Scale of the KL's gradient into the policy through a_{t-1} (the prior's input). 1 = the
+    # paper: the KL trains the policy. That same path lets the KL use the action as a channel to
+    # the prior (a_t carrying whatever helps predict s_{t+1}), against the L1 imitation term: the
+    # small preset's wm policy did not fit the expert (open-loop action L1 0.11 after 2000 steps,
+    # BC 0.03 with the same network; docs/results.md). 0 = the world model is only an auxiliary
+    # task of the shared encoder/history; values between scale the gradient.
+    policy_kl_grad: float = 1.0
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
     # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
     decode_frames: int | None = None
@@ -60,6 +67,8 @@ class LossConfig:
     def __post_init__(self) -> None:
         if self.free_nats < 0 or self.free_nats_dyn < 0:
             raise ValueError(f"loss.free_nats/free_nats_dyn must be >= 0, got {self.free_nats}/{self.free_nats_dyn}")
+        if not 0.0 <= self.policy_kl_grad <= 1.0:
+            raise ValueError(f"loss.policy_kl_grad must be in [0, 1], got {self.policy_kl_grad}")
         if self.decode_frames is not None and self.decode_frames < 1:
             raise ValueError(f"loss.decode_frames must be >= 1 or None, got {self.decode_frames}")
 
@@ -170,6 +179,14 @@ class WorldModel(nn.Module):
     def _act(self, s: torch.Tensor, h_prev: torch.Tensor) -> torch.Tensor:
         return self.policy(s, h_prev)
 
+    def _to_prior(self, a: torch.Tensor) -> torch.Tensor:
+        """The policy's action as the next prior's input, its gradient scaled by
+        ``loss.policy_kl_grad`` (the value is unchanged)."""
+        k = self.cfg.loss.policy_kl_grad
+        if k == 1.0 or not a.requires_grad:
+            return a
+        return a.detach() if k == 0.0 else a.detach() + k * (a - a.detach())
+
     # ------------------------------------------------------------------ training-time filtering
 
     def encode(self, batch: dict) -> torch.Tensor:
@@ -212,7 +229,7 @@ class WorldModel(nn.Module):
             acts.append(a)
             posts.append(post)
             h = self.rssm.history(h, s, a)
-            a_policy, a_expert = a, expert_actions[:, t]
+            a_policy, a_expert = self._to_prior(a), expert_actions[:, t]
         return Rollout(
             states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
             prior=_stack(priors) if priors else None, posterior=_stack(posts),
