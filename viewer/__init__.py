@@ -1,1 +1,7 @@
-"""wmgen.viewer: see the README. Filled in by later issues."""
+"""wmgen.viewer: the ``wmgen view`` browser app (docs/viewer.md).
+
+``app`` — ``ViewerSession``: one person's episode, imagined future and timeline, no browser;
+``server`` — ``ViewerServer``: the viser server, one ``ClientApp`` (GUI, 3D scene, worker
+thread) per browser tab; ``export`` — video and rerun exports; ``frames`` — tiles, the
+kinematic ego path. Nothing heavy is imported here.
+"""

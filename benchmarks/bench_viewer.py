@@ -1,0 +1,339 @@
+"""Benchmark `wmgen view`: action → new decoded frame latency, and memory with many clients.
+
+Run:  .venv/bin/python benchmarks/bench_viewer.py [--checkpoint checkpoints/small-wm]
+          [--data DIR] [--decoder-checkpoint DIFFUSION_DIR] [--clients 8] [--duration 120]
+Writes benchmarks/results/viewer.json and prints a summary. Target: <= 50 ms with StyleGAN.
+
+* app level, per decoder: one imagined step under a manual command (prior step + policy),
+  decoding the new latent, composing the GUI tiles and encoding them as JPEG — what the
+  server does between a button press and sending the frame (median / p95 of ``--steps``);
+* end to end through the websocket: a minimal viser protocol client (zstd + msgpack, the
+  wire format of ``viser.infra``) presses the "step" button and times until the camera
+  image update arrives (no browser rendering in the loop);
+* memory: resident set size (RSS) of the server process with ``--clients`` protocol clients
+  connected for ``--duration`` seconds, each playing its own episode at 10 Hz (sampled once a
+  second), plus ``--browser-pages`` real Chromium pages if asked for (their own memory is
+  Chromium's, not counted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from wmgen.fileio import atomic_write_json
+
+DIFFUSION_STEPS = 4  # sampling steps of a diffusion decoder (its interactive range: 1-4)
+
+
+def rss_mb(pid: int | str = "self") -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _stats(ms: list[float]) -> dict:
+    a = np.asarray(ms)
+    return {
+        "n": len(a),
+        "min_ms": float(a.min()),  # the least contended sample: the cost on an idle core
+        "median_ms": float(np.median(a)),
+        "mean_ms": float(a.mean()),
+        "p95_ms": float(np.percentile(a, 95)),
+        "max_ms": float(a.max()),
+    }
+
+
+def app_latency(server, steps: int) -> dict:
+    """Per decoder: step + decode + tiles + JPEG, with the GUI's sizes and JPEG quality."""
+    from wmgen.viewer import frames as fr
+    from wmgen.viewer.app import MAX_STEPS, Command, ViewerSession
+
+    cfg = server.cfg
+    out = {}
+    for name in server.decoders:
+        s = ViewerSession(server.model, server.decoders, server.meta.get("sensors"), cfg.warmup)
+        temporal = not getattr(server.decoders[name], "joint", True)
+        s.set_decoder(name, DIFFUSION_STEPS if temporal else None)
+        if server.drives:
+            s.start_recorded(cfg.data, int(server.drives[0]["index"]))
+        else:
+            s.start_fresh("highway", 0, cfg.fresh_frames)
+        parts = {"step": [], "decode": [], "compose_jpeg": [], "total": []}
+        for k in range(steps + 3):
+            if len(s.state.steps) >= MAX_STEPS - 1:
+                s.reset()
+            t0 = time.perf_counter()
+            s.step(Command("manual", 15.0 if k % 2 else -15.0, 0.0))
+            t1 = time.perf_counter()
+            f = s.frame()
+            t2 = time.perf_counter()
+            cam = fr.pair(f["real_rgb"], f["decoded_rgb"], cfg.image_height, "camera", name)
+            bev = fr.pair(f["real_bev"], f["decoded_bev"], cfg.image_height, "BEV", name)
+            fr.encode_jpeg(cam, cfg.jpeg_quality), fr.encode_jpeg(bev, cfg.jpeg_quality)
+            t3 = time.perf_counter()
+            if k >= 3:  # the first steps warm up allocators and caches
+                for key, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+                    parts[key].append(1000 * v)
+        out[name] = {key: _stats(v) for key, v in parts.items()}
+    return out
+
+
+def msgspec_encode(obj) -> bytes:
+    import msgspec
+
+    return msgspec.msgpack.encode(obj)
+
+
+class ProtocolClient:
+    """The smallest viser client: connects, decodes the server's frames, presses buttons."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url.replace("http://", "ws://")
+        self.updates: asyncio.Queue = asyncio.Queue()
+        self.ws = None
+
+    async def connect(self) -> None:
+        import viser
+        import websockets
+
+        self.ws = await websockets.connect(
+            self.url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None
+        )
+        self._reader = asyncio.create_task(self._read())
+        # viser counts a client as connected once it reports its camera, as the web client does
+        await self.ws.send(
+            msgspec_encode(
+                {
+                    "type": "ViewerCameraMessage",
+                    "wxyz": (1.0, 0.0, 0.0, 0.0),
+                    "position": (-22.0, 0.0, 26.0),
+                    "fov": 1.0,
+                    "near": 0.01,
+                    "far": 1000.0,
+                    "image_height": 700,
+                    "image_width": 900,
+                    "look_at": (8.0, 0.0, 0.0),
+                    "up_direction": (0.0, 0.0, 1.0),
+                }
+            )
+        )
+
+    async def _read(self) -> None:
+        import msgspec
+        import zstandard
+
+        dctx = zstandard.ZstdDecompressor()
+        try:
+            async for raw in self.ws:
+                n_inner = int.from_bytes(raw[:8], "little")
+                n_comp = int.from_bytes(raw[8:16], "little")
+                inner = msgspec.msgpack.decode(
+                    dctx.decompress(raw[16 : 16 + n_comp], max_output_size=n_inner)
+                )
+                now = time.perf_counter()
+                for m in inner["messages"]:
+                    if m.get("type") == "GuiUpdateMessage":
+                        self.updates.put_nowait((now, m["uuid"]))
+        except Exception:  # noqa: BLE001 - the connection closing ends the reader
+            return
+
+    async def press(self, uuid: str) -> None:
+        await self.ws.send(
+            msgspec_encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}})
+        )
+
+    async def wait_update(self, uuid: str, timeout: float = 30.0) -> float:
+        end = time.perf_counter() + timeout
+        while True:
+            t, u = await asyncio.wait_for(self.updates.get(), max(0.01, end - time.perf_counter()))
+            if u == uuid:
+                return t
+
+    def drain(self) -> None:
+        while not self.updates.empty():
+            self.updates.get_nowait()
+
+    async def close(self) -> None:
+        await self.ws.close()
+
+
+async def _new_app(server, known: set, timeout: float = 60.0):
+    end = time.time() + timeout
+    while time.time() < end:
+        fresh = [a for cid, a in server.apps.items() if cid not in known]
+        if fresh and fresh[0].session.state.episode is not None and fresh[0].frames_sent:
+            return fresh[0]
+        await asyncio.sleep(0.05)
+    raise TimeoutError("the viewer did not set up the new client in time")
+
+
+async def websocket_latency(server, url: str, steps: int) -> dict:
+    client = ProtocolClient(url)
+    await client.connect()
+    app = await _new_app(server, set())
+    app.jobs.put(("set_decoder", "stylegan"))  # the end-to-end figure is StyleGAN's
+    step_id, image_id = app.gui_step._impl.uuid, app.gui_camera._impl.uuid
+    ms = []
+    for k in range(steps + 3):
+        await asyncio.sleep(0.05)
+        client.drain()
+        t0 = time.perf_counter()
+        await client.press(step_id)
+        t1 = await client.wait_update(image_id)
+        if k >= 3:
+            ms.append(1000 * (t1 - t0))
+    await client.close()
+    return {"decoder": "stylegan", **_stats(ms)}
+
+
+async def memory_with_clients(server, url: str, clients: int, duration: float, play: bool) -> dict:
+    base = rss_mb()
+    conns, known = [], set(server.apps)
+    for _ in range(clients):
+        c = ProtocolClient(url)
+        await c.connect()
+        app = await _new_app(server, known)
+        known.add(app.client.client_id)
+        conns.append((c, app))
+        app.jobs.put(("set_decoder", "stylegan"))  # memory is measured here, not diffusion CPU
+        if play:
+            await c.press(app.gui_play._impl.uuid)
+    samples, t_end = [], time.time() + duration
+    while time.time() < t_end:
+        samples.append(rss_mb())
+        for c, _ in conns:
+            c.drain()
+        await asyncio.sleep(1.0)
+    steps = [len(app.session.state.steps) for _, app in conns]
+    for c, _ in conns:
+        await c.close()
+    return {
+        "clients": clients,
+        "duration_s": duration,
+        "playing": play,
+        "rss_before_mb": base,
+        "rss_peak_mb": max(samples),
+        "rss_end_mb": samples[-1],
+        "rss_per_client_mb": (max(samples) - base) / max(1, clients),
+        "timeline_steps_per_client": steps,
+    }
+
+
+def browser_pages(url: str, pages: int):
+    """Open ``pages`` Chromium pages on the viewer (kept open until the returned stop())."""
+    from playwright.sync_api import sync_playwright
+
+    ready, stop = threading.Event(), threading.Event()
+
+    def run() -> None:
+        with sync_playwright() as p:
+            b = p.chromium.launch(
+                executable_path="/usr/bin/chromium", args=["--no-sandbox", "--disable-gpu"]
+            )
+            for _ in range(pages):
+                b.new_page(viewport={"width": 900, "height": 700}).goto(url)
+            ready.set()
+            stop.wait()
+            b.close()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    ready.wait(timeout=300)
+    return lambda: (stop.set(), t.join(timeout=30))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default="checkpoints/small-wm")
+    ap.add_argument(
+        "--data",
+        default=None,
+        help="dataset for recorded episodes (default: a fresh highway drive)",
+    )
+    ap.add_argument(
+        "--decoder-checkpoint", default=None, help="a diffusion decoder folder to time as well"
+    )
+    ap.add_argument("--steps", type=int, default=50, help="latency samples per measurement")
+    ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument(
+        "--duration", type=float, default=120.0, help="seconds the clients stay connected"
+    )
+    ap.add_argument("--no-play", action="store_true", help="clients stay idle instead of playing")
+    ap.add_argument(
+        "--browser-pages", type=int, default=0, help="also open this many Chromium pages"
+    )
+    ap.add_argument("--out", default="benchmarks/results/viewer.json")
+    args = ap.parse_args(argv)
+
+    import torch
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    cfg = ViewConfig(
+        checkpoint=args.checkpoint,
+        data=args.data,
+        port=0,
+        export_dir="/tmp/wmgen-bench-exports",
+        decoder="diffusion" if args.decoder_checkpoint else "stylegan",
+        decoder_checkpoint=args.decoder_checkpoint,
+    )
+    server = ViewerServer(cfg)
+    result = {
+        "checkpoint": args.checkpoint,
+        "data": args.data,
+        "torch_threads": torch.get_num_threads(),
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "loadavg_start": os.getloadavg(),
+        "target_stylegan_ms": 50,
+        "app_latency": app_latency(server, args.steps),
+    }
+    url = server.start()
+    stop_pages = browser_pages(url, args.browser_pages) if args.browser_pages else None
+    try:
+        result["websocket_latency"] = asyncio.run(websocket_latency(server, url, args.steps))
+        result["memory"] = asyncio.run(
+            memory_with_clients(server, url, args.clients, args.duration, not args.no_play)
+        )
+        result["memory"]["browser_pages"] = args.browser_pages
+    finally:
+        if stop_pages:
+            stop_pages()
+        server.stop()
+    result["loadavg_end"] = os.getloadavg()
+    atomic_write_json(Path(args.out), result)
+    for name, r in result["app_latency"].items():
+        print(
+            f"app latency [{name}]: median {r['total']['median_ms']:.1f} ms, "
+            f"p95 {r['total']['p95_ms']:.1f} ms "
+            f"(step {r['step']['median_ms']:.1f}, decode {r['decode']['median_ms']:.1f}, "
+            f"tiles+JPEG {r['compose_jpeg']['median_ms']:.1f})"
+        )
+    w = result["websocket_latency"]
+    print(
+        "websocket press -> camera frame [stylegan]: "
+        f"median {w['median_ms']:.1f} ms, "
+        f"p95 {w['p95_ms']:.1f} ms"
+    )
+    m = result["memory"]
+    print(
+        f"RSS with {m['clients']} clients for {m['duration_s']:.0f} s: "
+        f"peak {m['rss_peak_mb']:.0f} MB "
+        f"(before {m['rss_before_mb']:.0f} MB, {m['rss_per_client_mb']:.1f} MB per client)"
+    )
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

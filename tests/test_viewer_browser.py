@@ -1,0 +1,148 @@
+"""End to end in a real headless Chromium: the viewer's page, its controls, two independent tabs."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+# Generous: about 40-60 s on an idle 2-core machine, but software WebGL and a CPU shared with
+# training jobs can stall a page for minutes; a slow page is not what this test is about.
+TIMEOUT_MS = 180_000
+# a quarter of the pixels in the 3D canvas (viser's own URL parameter): far cheaper in software GL
+PAGE_QUERY = "/?fixedDpr=0.5"
+
+
+def _playwright():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright not installed: pip install playwright")
+    if not (os.path.isfile(CHROMIUM) or shutil.which("chromium")):
+        pytest.skip("chromium not installed: apt-get install chromium")
+    return sync_playwright
+
+
+def _wait_step(page, n: int, timeout: float = TIMEOUT_MS) -> None:
+    page.wait_for_function(
+        "n => document.body.innerText.includes(`step ${n} /`)", arg=n, timeout=timeout
+    )
+
+
+def _frames(page) -> list[str]:
+    """The src of every streamed GUI image (viser shows them as blob: URLs)."""
+    return page.eval_on_selector_all(
+        "img", "els => els.map(e => e.src).filter(s => s.startsWith('blob:'))"
+    )
+
+
+def _press(page, name: str) -> None:
+    """Press a GUI button. A DOM click event, not a synthetic mouse click: Playwright's mouse click
+    waits for rendered frames, and software WebGL on a loaded CPU can stall those for tens of
+    seconds while the button itself is ready."""
+    page.get_by_role("button", name=name, exact=True).dispatch_event("click")
+
+
+def _digest(page, src: str) -> int:
+    """A checksum of the bytes behind a blob: URL, computed in the page."""
+    return page.evaluate(
+        """async src => { const b = new Uint8Array(await (await fetch(src)).arrayBuffer());
+                          let h = 0; for (const x of b) h = (h * 31 + x) >>> 0; return h; }""",
+        src,
+    )
+
+
+def test_viewer_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
+    sync_playwright = _playwright()
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    app = ViewerServer(
+        ViewConfig(
+            checkpoint=str(tiny_checkpoint),
+            data=str(tiny_dataset),
+            port=0,
+            export_dir=str(tmp_path / "exports"),
+        )
+    )
+    url = app.start()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"]
+            )
+            try:
+                one = browser.new_page(viewport={"width": 900, "height": 800})
+                one.set_default_timeout(TIMEOUT_MS)
+                one.goto(url + PAGE_QUERY)
+                _wait_step(one, 3, )  # the warm-up (4 real frames) is done
+                for name in (
+                    "◀ left",
+                    "▶ right",
+                    "▲ accelerate",
+                    "▼ brake",
+                    "push 30° left",
+                    "push 30° right",
+                    "▶ play",
+                    "step",
+                    "branch here",
+                    "reset",
+                ):
+                    assert one.get_by_role("button", name=name, exact=True).count() == 1, name
+                text = one.inner_text("body")
+                for label in (
+                    "steering °",
+                    "acceleration",
+                    "timeline step",
+                    "decoder",
+                    "KL(q‖p)",
+                    "prior std",
+                ):
+                    assert label in text, label
+                one.wait_for_function(
+                    "() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 2"
+                )
+                camera_before = _frames(one)[0]
+                digest_before = _digest(one, camera_before)
+
+                _press(one, "◀ left")
+                _wait_step(one, 4)
+                one.wait_for_function(
+                    "old => ![...document.images].some(i => i.src === old)", arg=camera_before
+                )
+                camera_after = _frames(one)[0]
+                assert camera_after != camera_before
+                assert _digest(one, camera_after) != digest_before
+                (first,) = app.apps.values()
+                assert abs(first.session.state.steps[3].applied[0] - 15 / 45) < 1e-6  # the left tap
+
+                # a second tab gets its own episode: stepping there leaves the first alone
+                two = browser.new_page(viewport={"width": 900, "height": 800})
+                two.set_default_timeout(TIMEOUT_MS)
+                two.goto(url + PAGE_QUERY)
+                _wait_step(two, 3, )
+                _press(two, "step")
+                _wait_step(two, 4)
+                _press(two, "step")
+                _wait_step(two, 5)
+                assert "step 4 /" in one.inner_text("body") and "step 5 /" not in one.inner_text(
+                    "body"
+                )
+                assert len(app.apps) == 2
+                lengths = sorted(len(a.session.state.steps) for a in app.apps.values())
+                assert lengths == [5, 6]
+
+                # export from the page: the GUI names the file it wrote
+                one.get_by_text("Export", exact=True).dispatch_event("click")  # open the folder
+                _press(one, ".webm")
+                one.wait_for_function(
+                    "() => document.body.innerText.includes('wrote')"
+                )
+                written = [p for p in (tmp_path / "exports").iterdir() if p.suffix == ".webm"]
+                assert len(written) == 1 and written[0].stat().st_size > 0
+                assert written[0].name in one.inner_text("body")
+            finally:
+                browser.close()
+    finally:
+        app.stop()

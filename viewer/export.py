@@ -1,0 +1,119 @@
+"""Export a viewer session's timeline: a video of its panels and a rerun ``.rrd`` recording.
+
+Video (``export_video``): one ``wmgen.studio.render.frame_panel`` per timeline step
+(real camera | decoded RGB | real BEV | decoded BEV, the policy's and the applied action
+as bars, a caption), 10 fps, written atomically by ``wmgen.studio.render.write_video``:
+``.webm`` = VP8 (plays in Chromium), ``.mp4`` = mp4v (desktop players).
+
+Recording (``export_rrd``), on the ``step`` timeline (one tick per timeline step):
+``decoded/camera/<i>`` and ``real/camera/<i>`` images, ``decoded/bev`` and ``real/bev``
+(colourised), scalars ``action/{applied,policy}/{steering,acceleration}``, ``prior_std``,
+``kl`` (only where a real frame exists), ``speed``; ``world/ego`` (the pose at each step) and
+the static ``world/ego_path`` (x, y, 0 in the world frame, metres) and ``world/real_path``;
+``info`` (a text document naming the checkpoint, episode and decoder). The file is written
+under a temporary name and renamed into place. Open it with ``rerun FILE.rrd``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from wmgen.errors import WmgenError
+
+VIDEO_SUFFIXES = (".webm", ".mp4")
+
+
+def default_name(session, suffix: str) -> str:
+    """A file name that says what it holds: <scenario>-<source>-<UTC time><suffix>."""
+    ep = session.state.episode
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S-%f")[:-3]
+    kind = "recorded" if ep.source.startswith("recorded") else "fresh"
+    return f"rollout-{ep.scenario}-{kind}-{stamp}{suffix}"
+
+
+def export_video(session, path: str | os.PathLike, fps: float = 10.0, size: int = 160) -> Path:
+    """Write every step of ``session``'s timeline as a panel video; returns the path."""
+    from wmgen.studio.render import write_video
+
+    path = Path(path)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise WmgenError(
+            f"{path}: video export writes {' or '.join(VIDEO_SUFFIXES)}, not {path.suffix!r}"
+        )
+    steps = session._need_episode().steps
+    frames = [session.panel(i, size=size) for i in range(len(steps))]
+    return write_video(path, np.stack(frames), fps=fps)
+
+
+def export_rrd(session, path: str | os.PathLike, meta: dict | None = None) -> Path:
+    """Write the timeline as a rerun recording (see the module docstring); returns the path."""
+    import rerun as rr
+    from wmgen.viewer.frames import colour_bev
+
+    path = Path(path)
+    if path.suffix.lower() != ".rrd":
+        raise WmgenError(f"{path}: a rerun recording must end in .rrd")
+    st = session._need_episode()
+    ep = st.episode
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.rrd")
+    rec = rr.RecordingStream("wmgen_view")
+    rec.save(str(tmp))
+    try:
+        info = {
+            "episode": ep.source,
+            "scenario": ep.scenario,
+            "appearance": ep.appearance,
+            "decoder": st.decoder,
+            "warmup_frames": st.warmup,
+            "steps": len(st.steps),
+            **(meta or {}),
+        }
+        rec.log(
+            "info",
+            rr.TextDocument(
+                "\n".join(f"- **{k}**: {v}" for k, v in info.items()), media_type="text/markdown"
+            ),
+            static=True,
+        )
+        poses = np.stack([r.pose for r in st.steps])
+        xyz = np.concatenate([poses[:, :2], np.zeros((len(poses), 1))], axis=1).astype(np.float32)
+        rec.log("world/ego_path", rr.LineStrips3D([xyz], colors=[(255, 0, 255)]), static=True)
+        real_xyz = np.concatenate([ep.ego_pose[:, :2], np.zeros((ep.frames, 1))], axis=1).astype(
+            np.float32
+        )
+        rec.log("world/real_path", rr.LineStrips3D([real_xyz], colors=[(60, 200, 90)]), static=True)
+        for i, r in enumerate(st.steps):
+            rec.set_time("step", sequence=i)
+            rgb, bev = session.decoded(i)
+            real_rgb, real_bev = session.real(i)
+            route = ep.route[r.t] if r.t < ep.frames else None
+            for c in range(rgb.shape[0]):
+                rec.log(f"decoded/camera/{c}", rr.Image(rgb[c]))
+                if real_rgb is not None:
+                    rec.log(f"real/camera/{c}", rr.Image(real_rgb[c]))
+            rec.log("decoded/bev", rr.Image(colour_bev(bev)))
+            if real_bev is not None:
+                rec.log("real/bev", rr.Image(colour_bev(real_bev, route)))
+            for name, a in (("policy", r.policy_action), ("applied", r.applied)):
+                if a is not None:
+                    rec.log(f"action/{name}/steering", rr.Scalars(float(a[0])))
+                    rec.log(f"action/{name}/acceleration", rr.Scalars(float(a[1])))
+            rec.log("prior_std", rr.Scalars(float(r.prior_std)))
+            if not math.isnan(r.kl):
+                rec.log("kl", rr.Scalars(float(r.kl)))
+            rec.log("speed", rr.Scalars(float(r.speed)))
+            rec.log("world/ego", rr.Points3D([xyz[i]], radii=0.8, colors=[(255, 150, 40)]))
+        rec.flush()
+    finally:
+        rec.disconnect()
+    if not tmp.is_file() or tmp.stat().st_size == 0:
+        tmp.unlink(missing_ok=True)
+        raise WmgenError(f"{path}: rerun wrote no data")
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,442 @@
+"""``wmgen view``: the viser server and each browser tab's controls.
+
+``ViewerServer(ViewConfig)`` loads the checkpoint, its decoders and (optionally) a
+dataset *before* any socket opens, so bad flags fail with one line. ``start()`` binds
+``host:port`` (127.0.0.1 by default; a port in use is an error, never silently moved)
+and gives every browser tab that connects its own ``ClientApp``: a ``ViewerSession``
+(``viewer.app``), its own GUI handles (``client.gui``), its own 3D scene
+(``client.scene``) and one worker thread. GUI callbacks only put commands on the
+worker's queue, so the page stays responsive while the model runs; the worker steps
+the session, then pushes the frames as JPEG (``gui.add_image(format="jpeg")``) and
+the scene in one ``client.atomic()`` batch. ``serve_forever()`` returns on SIGTERM or
+Ctrl-C after ``stop()``.
+
+3D scene (ego frame of the step under the cursor: x forward, y left, z up, metres):
+the decoded BEV as a textured plane on the ground, the ego as a box at the origin,
+the timeline's ego path in magenta (warm-up = recorded poses, imagined steps = the
+kinematic bicycle of the applied actions, see ``viewer.frames``) and the recorded
+drive's path in green.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import signal
+import socket
+import threading
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from wmgen.viewer import frames as fr
+from wmgen.viewer.app import PUSH_DEG, TAPS, Command, ViewerSession
+
+from wmgen.errors import WmgenError
+
+CONTROL_MODES = ("policy", "manual")
+TAP_LABELS = {
+    "◀ left": "left",
+    "▶ right": "right",
+    "▲ accelerate": "accelerate",
+    "▼ brake": "brake",
+}
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    checkpoint: str = "checkpoints/small-wm"
+    decoder: str = "stylegan"
+    decoder_checkpoint: str | None = None  # a `wmgen train-decoder` folder (e.g. diffusion)
+    data: str | None = None  # dataset for recorded episodes; None = fresh drives only
+    host: str = "127.0.0.1"
+    port: int = 8080  # 0 = any free port (tests)
+    export_dir: str = "wmgen-exports"
+    warmup: int = 4  # real frames the posterior filters before imagination starts
+    fresh_frames: int = 60  # real frames driven for a fresh episode (compared while they last)
+    fps: float = 10.0  # imagined steps per second while playing
+    image_height: int = 160  # px of each GUI tile
+    jpeg_quality: int = 80
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"--port must be in 0..65535, got {self.port}")
+        if self.warmup < 1:
+            raise ValueError(f"--warmup must be >= 1, got {self.warmup}")
+        if not 0 < self.fps <= 30:
+            raise ValueError(f"fps must be in (0, 30], got {self.fps}")
+
+
+def _check_port(host: str, port: int) -> None:
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(
+            socket.SOL_SOCKET, socket.SO_REUSEADDR, 1
+        )  # as asyncio binds: TIME_WAIT is fine
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            raise WmgenError(
+                f"port {port} on {host} is in use or not available ({e.strerror}); "
+                f"pick another with --port, e.g. --port {port + 1}"
+            ) from None
+
+
+class ViewerServer:
+    """The model, its decoders, the dataset, and one ``ClientApp`` per connected tab."""
+
+    def __init__(self, cfg: ViewConfig) -> None:
+        from wmgen.training.checkpoint import load_model
+
+        from wmgen.studio.decoding import resolve_decoder
+        from wmgen.studio.episodes import recorded_drives
+
+        self.cfg = cfg
+        self.model, self.meta = load_model(cfg.checkpoint)
+        if self.model.cfg.mode == "bc":
+            raise WmgenError(
+                f"{cfg.checkpoint}: a behaviour-cloning checkpoint (mode bc) has no prior, so it "
+                "cannot "
+                "imagine; give a world-model run (mode wm), e.g. --checkpoint checkpoints/small-wm"
+            )
+        own = self.model.cfg.decoder
+        self.decoders = {own: resolve_decoder(self.model, own)}
+        if cfg.decoder != own or cfg.decoder_checkpoint:
+            self.decoders[cfg.decoder] = resolve_decoder(
+                self.model, cfg.decoder, cfg.decoder_checkpoint, model_checkpoint=cfg.checkpoint
+            )
+        self.default_decoder = cfg.decoder
+        self.drives = recorded_drives(cfg.data) if cfg.data else []
+        if cfg.data and not self.drives:
+            raise WmgenError(
+                f"{cfg.data}: the dataset has no finished drives (see `wmgen info {cfg.data}`)"
+            )
+        self.server = None
+        self.apps: dict[int, ClientApp] = {}
+        self._lock = threading.Lock()
+        self._stopped = threading.Event()
+
+    @property
+    def url(self) -> str:
+        host = self.cfg.host if self.cfg.host not in ("0.0.0.0", "::") else "localhost"
+        return f"http://{host}:{self.server.get_port()}"
+
+    def start(self) -> str:
+        import viser
+
+        _check_port(self.cfg.host, self.cfg.port)
+        self.server = viser.ViserServer(
+            host=self.cfg.host, port=self.cfg.port, label="wmgen view", verbose=False
+        )
+        if self.cfg.port and self.server.get_port() != self.cfg.port:  # lost a race for the port
+            self.server.stop()
+            raise WmgenError(f"port {self.cfg.port} is in use; pick another with --port")
+        self.server.initial_camera.position = (-22.0, 0.0, 26.0)
+        self.server.initial_camera.look_at = (8.0, 0.0, 0.0)
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        return self.url
+
+    def _connect(self, client) -> None:
+        app = ClientApp(self, client)
+        with self._lock:
+            self.apps[client.client_id] = app
+        app.start()
+
+    def _disconnect(self, client) -> None:
+        with self._lock:
+            app = self.apps.pop(client.client_id, None)
+        if app is not None:
+            app.stop()
+
+    def stop(self) -> None:
+        with self._lock:
+            apps, self.apps = list(self.apps.values()), {}
+        for app in apps:
+            app.stop()
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+        self._stopped.set()
+
+    def serve_forever(self) -> None:
+        """Block until SIGTERM / Ctrl-C (or ``stop()`` from another thread), then stop."""
+
+        def _handler(signum, frame):  # viser alone ignores SIGTERM (PROBE.md)
+            self._stopped.set()
+
+        old = {s: signal.signal(s, _handler) for s in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            while not self._stopped.wait(0.5):
+                pass
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            self.stop()
+
+
+class ClientApp:
+    """One browser tab: its session, GUI handles, 3D scene and worker thread."""
+
+    def __init__(self, owner: ViewerServer, client) -> None:
+        self.owner, self.client, self.cfg = owner, client, owner.cfg
+        self.session = ViewerSession(
+            owner.model, owner.decoders, owner.meta.get("sensors"), owner.cfg.warmup
+        )
+        self.session.set_decoder(owner.default_decoder)
+        self.jobs: queue.Queue = queue.Queue()
+        self.playing = False
+        self.last_export = ""
+        self.frames_sent = 0  # for tests and the benchmark
+        self._thread = threading.Thread(
+            target=self._run, name=f"wmgen-view-{client.client_id}", daemon=True
+        )
+        self._alive = True
+        self._build_gui()
+
+    # ------------------------------------------------------------------ GUI
+
+    def _build_gui(self) -> None:
+        gui, o = self.client.gui, self.owner
+        gui.configure_theme(control_width="large")
+        self.gui_status = gui.add_markdown("**starting…**")
+        blank = np.zeros((self.cfg.image_height, 2 * self.cfg.image_height, 3), np.uint8)
+        q = self.cfg.jpeg_quality
+        self.gui_camera = gui.add_image(blank, label="camera", format="jpeg", jpeg_quality=q)
+        self.gui_bev = gui.add_image(blank, label="BEV", format="jpeg", jpeg_quality=q)
+        with gui.add_folder("Drive"):
+            self.gui_control = gui.add_dropdown(
+                "control",
+                CONTROL_MODES,
+                initial_value="policy",
+                hint="what Play and Step apply: the policy or the sliders",
+            )
+            self.gui_steer = gui.add_slider("steering °", -45.0, 45.0, 1.0, 0.0, hint="+ = left")
+            self.gui_accel = gui.add_slider("acceleration", -1.0, 1.0, 0.05, 0.0, hint="× 5 m/s²")
+            self.gui_taps = gui.add_button_group("tap = one step", list(TAP_LABELS))
+            self.gui_push_l = gui.add_button(f"push {PUSH_DEG:.0f}° left")
+            self.gui_push_r = gui.add_button(f"push {PUSH_DEG:.0f}° right")
+        with gui.add_folder("Timeline"):
+            self.gui_play = gui.add_button("▶ play")
+            self.gui_step = gui.add_button("step")
+            self.gui_scrub = gui.add_slider("timeline step", 0, 1, 1, 0)
+            self.gui_branch = gui.add_button(
+                "branch here", hint="cut the future after this step (kept as a branch)"
+            )
+            self.gui_restore = gui.add_button("restore last branch")
+            self.gui_reset = gui.add_button("reset")
+        with gui.add_folder("Decoder"):
+            self.gui_decoder = gui.add_dropdown(
+                "decoder", tuple(o.decoders), initial_value=o.default_decoder
+            )
+            temporal = any(not getattr(d, "joint", True) for d in o.decoders.values())
+            self.gui_dsteps = gui.add_slider("diffusion steps", 1, 50, 1, 4, visible=temporal)
+        with gui.add_folder("Episode", expand_by_default=False):
+            options = ("recorded", "fresh") if o.drives else ("fresh",)
+            self.gui_source = gui.add_dropdown("source", options, initial_value=options[0])
+            first = int(o.drives[0]["index"]) if o.drives else 0
+            self.gui_drive = gui.add_number(
+                "recorded drive", first, min=0, step=1, visible=bool(o.drives)
+            )
+            from wmgen.sim.scenarios import SCENARIOS
+
+            self.gui_scenario = gui.add_dropdown(
+                "scenario", tuple(SCENARIOS), initial_value="highway"
+            )
+            self.gui_seed = gui.add_number("seed", 0, min=0, step=1)
+            self.gui_start = gui.add_button("start episode")
+        with gui.add_folder("Export", expand_by_default=False):
+            self.gui_export = gui.add_button_group("export rollout", [".webm", ".mp4", ".rrd"])
+            self.gui_export_md = gui.add_markdown(
+                f"files go to `{Path(self.cfg.export_dir).resolve()}`"
+            )
+        self._wire()
+        self.client.scene.add_grid(
+            "/grid", width=80, height=80, cell_size=5.0, position=(0, 0, -0.02)
+        )
+        self.client.scene.add_box(
+            "/ego", color=(255, 150, 40), dimensions=(5.0, 2.0, 1.5), position=(0, 0, 0.75)
+        )
+
+    def _wire(self) -> None:
+        put = self.jobs.put
+        self.gui_taps.on_click(lambda e: put(("tap", TAP_LABELS[e.target.value])))
+        self.gui_push_l.on_click(lambda _: put(("push", PUSH_DEG)))
+        self.gui_push_r.on_click(lambda _: put(("push", -PUSH_DEG)))
+        self.gui_play.on_click(lambda _: put(("play", None)))
+        self.gui_step.on_click(lambda _: put(("step", None)))
+        self.gui_branch.on_click(lambda _: put(("branch", None)))
+        self.gui_restore.on_click(lambda _: put(("restore", None)))
+        self.gui_reset.on_click(lambda _: put(("reset", None)))
+        self.gui_start.on_click(lambda _: put(("start", None)))
+        self.gui_export.on_click(lambda e: put(("export", e.target.value)))
+        self.gui_decoder.on_update(lambda _: put(("decoder", None)))
+        self.gui_dsteps.on_update(lambda _: put(("decoder", None)))
+
+        def scrub(e) -> None:
+            if e.client is not None:  # a person moved it (server-side updates have no client)
+                put(("scrub", int(e.target.value)))
+
+        self.gui_scrub.on_update(scrub)
+
+    # ------------------------------------------------------------------ worker
+
+    def start(self) -> None:
+        self.jobs.put(("start", None))
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._alive = False
+        self.jobs.put(("quit", None))
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=5)
+
+    def _run(self) -> None:
+        period = 1.0 / self.cfg.fps
+        while self._alive:
+            busy = self.playing or bool(self.session.state.pending)
+            try:
+                job = self.jobs.get(timeout=period if busy else 0.5)
+            except queue.Empty:
+                job = ("tick", None) if busy else None
+            if job is None:
+                continue
+            if job[0] == "quit":
+                return
+            try:
+                self._do(*job)
+                if not self._alive:  # the tab closed while the model ran
+                    return
+                self._render()
+            except (WmgenError, ValueError, FileNotFoundError) as e:
+                self.playing = False
+                self.gui_play.label = "▶ play"
+                self.gui_status.content = f"**error:** {e}"
+            except Exception as e:  # noqa: BLE001 - keep the tab alive; traceback to the log
+                if not self._alive:
+                    return
+                traceback.print_exc()
+                self.playing = False
+                self.gui_status.content = f"**internal error:** {type(e).__name__}: {e}"
+
+    def _manual(self) -> Command:
+        return Command("manual", float(self.gui_steer.value), float(self.gui_accel.value))
+
+    def _do(self, kind: str, arg) -> None:
+        s = self.session
+        if kind == "start":
+            self.playing = False
+            self.gui_status.content = (
+                "**starting the episode…** (the expert drives, the posterior warms up)"
+            )
+            if self.gui_source.value == "recorded":
+                s.start_recorded(self.cfg.data, int(self.gui_drive.value))
+            else:
+                s.start_fresh(
+                    self.gui_scenario.value, int(self.gui_seed.value), self.cfg.fresh_frames
+                )
+        elif kind == "tick":
+            mode = self.gui_control.value
+            s.step(Command("policy") if mode == "policy" else self._manual())
+        elif kind == "step":
+            s.step(Command("policy") if self.gui_control.value == "policy" else self._manual())
+        elif kind == "tap":
+            steer, accel = TAPS[arg]
+            s.step(Command("manual", steer, accel))
+        elif kind == "push":
+            s.queue_push(arg)
+            s.step()  # the first push step now; the rest play out at the tick rate
+        elif kind == "play":
+            self.playing = not self.playing
+            self.gui_play.label = "⏸ pause" if self.playing else "▶ play"
+        elif kind == "scrub":
+            self.playing = False
+            self.gui_play.label = "▶ play"
+            s.scrub(min(arg, len(s.state.steps) - 1))
+        elif kind == "branch":
+            s.branch()
+        elif kind == "restore":
+            s.restore_branch()
+        elif kind == "reset":
+            s.reset()
+        elif kind == "set_decoder":  # from code (benchmark): select a decoder by name
+            self.gui_decoder.value = arg
+        elif kind == "decoder":
+            name = self.gui_decoder.value
+            temporal = not getattr(self.owner.decoders[name], "joint", True)
+            s.set_decoder(name, int(self.gui_dsteps.value) if temporal else None)
+        elif kind == "export":
+            from wmgen.viewer.export import default_name
+
+            out = Path(self.cfg.export_dir) / default_name(s, arg)
+            meta = {"checkpoint": str(self.owner.meta.get("path"))}
+            path = s.export_rrd(out, meta) if arg == ".rrd" else s.export_video(out)
+            self.last_export = str(Path(path).resolve())
+            self.gui_export_md.content = f"wrote `{self.last_export}`"
+
+    def _render(self) -> None:
+        s, h = self.session, self.cfg.image_height
+        if s.state.episode is None:
+            return
+        st, rec = s.state, s.current
+        f = s.frame()
+        imagined, recorded = s.path()
+        bev_cfg = _bev_config(self.owner.meta.get("sensors"), st.episode.bev.shape[1])
+        dec_bev = fr.draw_path(
+            fr.upscale_nearest(f["decoded_bev"], 4), bev_cfg, imagined, colour=(255, 0, 255)
+        )
+        cam = fr.pair(f["real_rgb"], f["decoded_rgb"], h, "camera", st.decoder)
+        bev = fr.pair(f["real_bev"], dec_bev, h, "BEV", st.decoder)
+        a = rec.applied
+        applied = "—" if a is None else f"{a[0] * 45:+.0f}°, {a[1]:+.2f}"
+        kl = "—" if math.isnan(rec.kl) else f"{rec.kl:.2f} nats"
+        status = (
+            f"**step {st.cursor}** / {len(st.steps) - 1} · t = {rec.t} · {rec.kind} "
+            f"({rec.source})"
+            f"{' · ▶ playing' if self.playing else ''}\n\n"
+            f"applied: {applied} · policy: {rec.policy_action[0] * 45:+.0f}°, "
+            f"{rec.policy_action[1]:+.2f}\n\n"
+            f"prior std {rec.prior_std:.3f} · KL(q‖p) {kl} · speed {rec.speed:.1f} m/s\n\n"
+            f"episode `{st.episode.source}` ({st.episode.frames} real frames, warm-up {st.warmup})"
+            f" · branches kept {len(st.branches)}"
+        )
+        extent = bev_cfg.size * bev_cfg.resolution
+        with self.client.atomic():
+            self.gui_camera.image = cam
+            self.gui_bev.image = bev
+            self.gui_status.content = status
+            self.gui_scrub.max = max(1, len(st.steps) - 1)
+            self.gui_scrub.value = st.cursor
+            sc = self.client.scene
+            # viser lays an image's rows along its local -y: flip the rows, then turn the plane
+            # by -90° about z, so that image up = ego forward (+x) and image right = ego right (-y)
+            sc.add_image(
+                "/bev",
+                np.ascontiguousarray(np.flipud(fr.upscale_nearest(f["decoded_bev"], 4))),
+                extent,
+                extent,
+                format="jpeg",
+                position=((bev_cfg.ego_row - 0.5) * extent, 0.0, 0.0),
+                wxyz=(math.sqrt(0.5), 0.0, 0.0, -math.sqrt(0.5)),
+            )
+            _polyline(sc, "/path/imagined", imagined, (255, 0, 255), 0.35)
+            _polyline(sc, "/path/recorded", recorded, (60, 200, 90), 0.2)
+        self.frames_sent += 1
+
+
+def _bev_config(sensors: dict | None, size: int):
+    from wmgen.sim.config import BEVConfig, SensorConfig
+
+    if sensors:
+        return SensorConfig.from_dict(sensors).bev
+    return BEVConfig(size=size)
+
+
+def _polyline(scene, name: str, xy: np.ndarray, colour, thickness: float) -> None:
+    if len(xy) < 2:
+        return
+    pts = np.concatenate([xy, np.full((len(xy), 1), 0.1)], axis=1).astype(np.float32)  # (N, 3)
+    segments = np.stack([pts[:-1], pts[1:]], axis=1)  # (N-1, 2, 3)
+    scene.add_line_segments(name, segments, colour, thickness=thickness)
