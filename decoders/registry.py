@@ -34,6 +34,10 @@ DECODERS: dict[str, DecoderEntry] = {
         "stylegan", "wmgen.decoders.stylegan", None,
         "StyleGAN-like: learned constant, style-modulated convolutions, multi-scale heads; trained in the ELBO",
     ),
+    "diffusion": DecoderEntry(
+        "diffusion", "wmgen.decoders.diffusion", "diffusion",
+        "latent video diffusion: diffusers AutoencoderKL + spatio-temporal UNet, EDM; trained post hoc",
+    ),
 }
 
 

@@ -243,7 +243,7 @@ def cmd_train_vae(args: argparse.Namespace) -> int:
                          seed=args.seed, checkpoint_every=args.checkpoint_every, resume=args.resume,
                          progress=not args.quiet)
     s = train_vae(cfg)
-    print(f"trained the VAE {s['steps']} steps ({s['steps_this_call']} now, {s['s_per_step']:.2f} s/step); "
+    print(f"trained the VAE {s['steps']} steps ({s['steps_this_call']} now, {s['s_per_step']:.2f} s/step, {s['cpu_s_per_step']:.2f} CPU-s/step); "
           f"checkpoint {s['checkpoint']} (use it as --vae {args.out})")
     return 0
 
@@ -259,7 +259,7 @@ def cmd_train_decoder(args: argparse.Namespace) -> int:
     )
     s = train_decoder(cfg)
     print(f"trained the {args.decoder} decoder {s['steps']} steps ({s['steps_this_call']} now, "
-          f"{s['s_per_step']:.2f} s/step); decoder folder {s['checkpoint']}")
+          f"{s['s_per_step']:.2f} s/step, {s['cpu_s_per_step']:.2f} CPU-s/step); decoder folder {s['checkpoint']}")
     return 0
 
 

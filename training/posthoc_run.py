@@ -1,0 +1,143 @@
+"""Run-folder plumbing shared by the post-hoc trainers (``wmgen train-vae``,
+``wmgen train-decoder``): the same layout and guarantees as the world model's runs.
+
+    RUN/train_config.json      the trainer's config (resume must match it, steps aside)
+    RUN/metrics.jsonl          one JSON line per logged step
+    RUN/latest.json            {"checkpoint": "step_000400", "step": 400}   <- replaced atomically
+    RUN/step_000400/           written as RUN/.step_000400.tmp, then renamed into place
+        training_state.safetensors / training_state.json   (optimizer, scheduler, torch RNG, step)
+        + what the trainer puts there (its model files)
+
+Batches and noise of step k depend only on (seed, k), so a run killed at any moment and
+resumed continues exactly as the uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+from wmgen.training.checkpoint import _optimizer_tensors
+
+from wmgen.errors import WmgenError
+from wmgen.fileio import atomic_write_json
+
+
+class RunError(WmgenError, ValueError):
+    """A run folder cannot be created or resumed as asked."""
+
+
+def prepare_run(
+    out: str | os.PathLike,
+    config,
+    resume: bool,
+    resume_free: tuple[str, ...] = ("out", "steps", "resume", "progress"),
+) -> Path | None:
+    """Create/validate RUN; returns the checkpoint folder to resume from (or None)."""
+    run = Path(out)
+    now = {k: v for k, v in asdict(config).items()}
+    now = json.loads(json.dumps(now, default=str))
+    ckpt = None
+    if run.exists() and any(run.iterdir()):
+        if not resume:
+            raise FileExistsError(
+                f"{run} exists and is not empty; pass --resume to continue it or pick a new --out"
+            )
+        saved_path = run / "train_config.json"
+        if saved_path.is_file():
+            saved = json.loads(saved_path.read_text())
+            diff = [k for k in now if k not in resume_free and saved.get(k) != now[k]]
+            if diff:
+                raise RunError(
+                    f"{run}: --resume with different settings "
+                    f"({', '.join(f'{k}: {saved.get(k)!r} -> {now[k]!r}' for k in diff)}); "
+                    "resume with the original arguments or train into a new --out"
+                )
+        if (run / "latest.json").is_file():
+            try:
+                ckpt = run / json.loads((run / "latest.json").read_text())["checkpoint"]
+            except (json.JSONDecodeError, KeyError) as e:
+                raise RunError(
+                    f"{run / 'latest.json'}: unreadable ({e}); delete the run or fix the file"
+                ) from e
+            if not ckpt.is_dir():
+                raise RunError(f"{run / 'latest.json'} points to {ckpt.name}, which is missing")
+    elif resume and not run.exists():
+        raise FileNotFoundError(f"{run}: nothing to resume (the directory does not exist)")
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run / "train_config.json", now)
+    return ckpt
+
+
+def truncate_metrics(run: Path, start_step: int) -> None:
+    """Drop metrics lines after the checkpoint we resume from: they will be logged again."""
+    path = run / "metrics.jsonl"
+    if path.exists():
+        kept = [
+            ln
+            for ln in path.read_text().splitlines()
+            if ln and json.loads(ln)["step"] <= start_step
+        ]
+        path.write_text("".join(ln + "\n" for ln in kept))
+
+
+def append_metrics(run: Path, record: dict) -> None:
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def step_seed(seed: int, step: int, salt: int = 0) -> int:
+    """A generator seed that depends only on (seed, step): exact resume."""
+    return int(np.random.default_rng([seed, step, salt]).integers(2**62))
+
+
+def step_indices(seed: int, step: int, size: int, batch: int) -> list[int]:
+    """Dataset indices of step ``step`` (the world model's StepSampler draw, one process)."""
+    return np.random.default_rng([seed, step]).integers(0, size, size=batch).tolist()
+
+
+def save_step(
+    run: Path,
+    step: int,
+    optimizer: torch.optim.Optimizer,
+    scheduler,
+    extra_state: dict,
+    write_model: Callable[[Path], None],
+    extra_tensors: dict[str, torch.Tensor] | None = None,
+    keep: int = 2,
+) -> Path:
+    """Write RUN/step_XXXXXX atomically (``write_model(tmp)`` adds the model files), point
+    latest.json at it, keep the newest ``keep`` step folders."""
+    name = f"step_{step:06d}"
+    final, tmp = run / name, run / f".{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    write_model(tmp)
+    tensors, optim_meta = _optimizer_tensors(optimizer)
+    tensors["rng.torch"] = torch.get_rng_state()
+    tensors.update(extra_tensors or {})
+    save_file(tensors, str(tmp / "training_state.safetensors"))
+    atomic_write_json(
+        tmp / "training_state.json",
+        {
+            "step": step,
+            "optimizer": optim_meta,
+            "scheduler": scheduler.state_dict() if scheduler is not None else None,
+            **extra_state,
+        },
+    )
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    atomic_write_json(run / "latest.json", {"checkpoint": name, "step": step})
+    old = sorted(p for p in run.glob("step_*") if p.is_dir() and p.name != name)
+    for p in old[: max(0, len(old) - (keep - 1))]:
+        shutil.rmtree(p, ignore_errors=True)
+    return final
