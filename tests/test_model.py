@@ -176,3 +176,17 @@ def test_decode_frames_subsamples_the_reconstruction():
     model.decoder.loss = lambda z, rgb, bev: (seen.append(z.shape[1]), original(z, rgb, bev))[1]
     total, _ = model.loss(fake_batch())
     assert seen == [2] and torch.isfinite(total)
+
+
+def test_rssm_init_std_sets_both_heads_sigma_at_initialisation():
+    from wmgen.model.rssm import RSSM, RSSMConfig
+
+    torch.manual_seed(0)
+    rssm = RSSM(RSSMConfig(state_dim=8, history_dim=16, hidden_dim=16, action_embed_dim=4,
+                           min_std=0.01, init_std=0.1), obs_dim=12)
+    h, a = torch.zeros(3, 16), torch.zeros(3, 2)
+    # the last layer's weights still add input-dependent spread; the bias centres σ on init_std
+    for g in (rssm.prior(h, a), rssm.posterior(torch.zeros(3, 12), h, a)):
+        assert g.std.mean().item() == pytest.approx(0.1, rel=0.3)
+    with pytest.raises(ValueError, match="init_std"):
+        RSSMConfig(min_std=0.1, init_std=0.05)

@@ -29,10 +29,15 @@ class RSSMConfig:
     action_embed_dim: int = 32
     min_std: float = 0.1  # σ = softplus(raw) + min_std keeps the KL finite
     action_in_gru: bool = False
+    # σ of both heads at initialisation; None = softplus(0) + min_std (≈ 0.79 at min_std 0.1).
+    # A noisy posterior makes s_t a low-SNR channel the policy learns to ignore (docs/results.md).
+    init_std: float | None = None
 
     def __post_init__(self) -> None:
         if self.min_std <= 0:
             raise ValueError(f"rssm.min_std must be > 0, got {self.min_std}")
+        if self.init_std is not None and self.init_std <= self.min_std:
+            raise ValueError(f"rssm.init_std must be > rssm.min_std ({self.min_std}), got {self.init_std}")
 
 
 @dataclass
@@ -86,10 +91,17 @@ def _mlp(i: int, hidden: int, o: int) -> nn.Sequential:
 class GaussianHead(nn.Module):
     """MLP → (mean, std) with std = softplus(raw) + min_std."""
 
-    def __init__(self, input_dim: int, hidden: int, state_dim: int, min_std: float) -> None:
+    def __init__(
+        self, input_dim: int, hidden: int, state_dim: int, min_std: float, init_std: float | None = None
+    ) -> None:
         super().__init__()
         self.net = _mlp(input_dim, hidden, 2 * state_dim)
         self.min_std = min_std
+        if init_std is not None:
+            # bias of the std half = softplus⁻¹(init_std − min_std), so σ starts at init_std
+            x = torch.tensor(init_std - min_std)
+            with torch.no_grad():
+                self.net[-1].bias[state_dim:] = x + torch.log(-torch.expm1(-x))
 
     def forward(self, x: torch.Tensor) -> Gaussian:
         mean, raw = self.net(x).chunk(2, dim=-1)
@@ -107,9 +119,12 @@ class RSSM(nn.Module):
         self.gru_input = nn.Sequential(nn.Linear(gru_in, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.SiLU())
         self.gru = DreamerGRU(cfg.hidden_dim, cfg.history_dim)
         self.posterior_head = GaussianHead(
-            obs_dim + cfg.history_dim + cfg.action_embed_dim, cfg.hidden_dim, cfg.state_dim, cfg.min_std
+            obs_dim + cfg.history_dim + cfg.action_embed_dim, cfg.hidden_dim, cfg.state_dim, cfg.min_std,
+            cfg.init_std,
         )
-        self.prior_head = GaussianHead(cfg.history_dim + cfg.action_embed_dim, cfg.hidden_dim, cfg.state_dim, cfg.min_std)
+        self.prior_head = GaussianHead(
+            cfg.history_dim + cfg.action_embed_dim, cfg.hidden_dim, cfg.state_dim, cfg.min_std, cfg.init_std
+        )
 
     def history(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         """H_t = GRU(H_{t-1}, s_t) (and a_t when ``action_in_gru``)."""
