@@ -1,0 +1,100 @@
+"""Open-loop diagnostics of a checkpoint's policy on recorded drives (docs/results.md, "Why").
+
+For random batches of 12-frame windows of a dataset (the training sampler's draws at steps
+far beyond any run's length), with the posterior means (``observe(sample=False)``):
+
+* action L1 against the expert, per dimension (steering, acceleration);
+* input sensitivity: how far the action moves when the policy's s_t (or H_{t-1}) is swapped
+  between random frames of the batch, the other input kept — a policy that ignores its
+  latent barely moves;
+* the posterior's mean std, the spread of its means across frames, and the prior's std.
+
+    python benchmarks/diagnose_policy.py --data data/small256 checkpoints/small-bc checkpoints/small-wm
+
+Writes ``benchmarks/results/policy_diagnostics.json`` (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from wmgen.training.checkpoint import load_model
+from wmgen.training.loop import StepSampler
+
+from wmgen.data.dataset import EpisodeWindowDataset
+from wmgen.fileio import atomic_write_json
+
+
+def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch_size: int) -> dict:
+    model, meta = load_model(checkpoint)
+    model.eval()
+    sampler = StepSampler(len(dataset), batch_size, 10**9, 0, 0, 0, 1)
+    swap = torch.Generator().manual_seed(0)
+    l1, swap_s, swap_h, post_std, spread, prior_std = [], [], [], [], [], []
+    for k in range(batches):
+        idx = sampler.indices(10**6 + k)
+        items = [dataset[i] for i in idx]
+        b = {key: torch.stack([it[key] for it in items]) for key in items[0]}
+        with torch.no_grad():
+            r = model.observe(model.encode(b), b["action"], sample=False)
+            s, h = r.states.flatten(0, 1), r.histories.flatten(0, 1)  # (B*T, S), (B*T, Hd)
+            a = model.policy(s, h)
+            perm = torch.randperm(s.shape[0], generator=swap)
+            l1.append((a - b["action"].flatten(0, 1)).abs().mean(0))
+            swap_s.append((model.policy(s[perm], h) - a).abs().mean(0))
+            swap_h.append((model.policy(s, h[perm]) - a).abs().mean(0))
+            post_std.append(r.posterior.std.mean())
+            spread.append(r.posterior.mean.std((0, 1)).mean())
+            if r.prior is not None:
+                prior_std.append(r.prior.std.mean())
+
+    def pair(xs):
+        m = torch.stack(xs).mean(0).tolist()
+        return {"steering": m[0], "acceleration": m[1]}
+
+    return {
+        "checkpoint": checkpoint,
+        "mode": meta["config"]["mode"],
+        "windows": batches * batch_size,
+        "action_l1": pair(l1),
+        "action_change_when_s_swapped": pair(swap_s),
+        "action_change_when_h_swapped": pair(swap_h),
+        "posterior_std": float(torch.stack(post_std).mean()),
+        "posterior_mean_spread": float(torch.stack(spread).mean()),
+        "prior_std": float(torch.stack(prior_std).mean()) if prior_std else None,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoints", nargs="+", help="run or step folders written by `wmgen train`")
+    p.add_argument("--data", required=True, help="dataset directory (e.g. the training data)")
+    p.add_argument("--batches", type=int, default=30)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--out", default="benchmarks/results/policy_diagnostics.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    np.random.seed(0)
+    dataset = EpisodeWindowDataset(args.data, window=12, stride=2)
+    results = [diagnose(c, dataset, args.batches, args.batch_size) for c in args.checkpoints]
+    for r in results:
+        print(
+            f"{r['checkpoint']} ({r['mode']}): L1 steer {r['action_l1']['steering']:.3f} "
+            f"accel {r['action_l1']['acceleration']:.3f}; swap s -> "
+            f"{r['action_change_when_s_swapped']['steering']:.4f}/{r['action_change_when_s_swapped']['acceleration']:.4f}, "
+            f"swap H -> {r['action_change_when_h_swapped']['steering']:.4f}/"
+            f"{r['action_change_when_h_swapped']['acceleration']:.4f}; posterior std {r['posterior_std']:.3f}, "
+            f"spread of means {r['posterior_mean_spread']:.3f}"
+        )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out, {"data": args.data, "results": results})
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
