@@ -26,6 +26,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -97,31 +98,32 @@ def _optimizer_state(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
-def save_checkpoint(
-    run_dir: str | os.PathLike, model: WorldModel, optimizer: torch.optim.Optimizer, scheduler, step: int,
-    extra_state: dict, provenance_info: dict, keep: int = 2, sensors: dict | None = None,
-) -> Path:
-    """Write RUN/step_XXXXXX atomically, point latest.json at it, keep the newest ``keep``."""
+def write_training_state(
+    folder: Path, optimizer: torch.optim.Optimizer, scheduler, step: int, extra_state: dict,
+    extra_tensors: dict[str, torch.Tensor] | None = None,
+) -> None:
+    """training_state.safetensors (optimizer tensors, torch RNG, ``extra_tensors``) and
+    training_state.json (step, optimizer layout, scheduler, ``extra_state``) into ``folder``."""
+    tensors, optim_meta = _optimizer_tensors(optimizer)
+    tensors["rng.torch"] = torch.get_rng_state()
+    tensors.update(extra_tensors or {})
+    save_file(tensors, str(folder / "training_state.safetensors"))
+    write_json_atomic(folder / "training_state.json", {
+        "step": step, "optimizer": optim_meta,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None, **extra_state,
+    })
+
+
+def write_step_folder(run_dir: str | os.PathLike, step: int, write: Callable[[Path], None], keep: int = 2) -> Path:
+    """RUN/step_XXXXXX written atomically: ``write(tmp)`` fills a temporary folder, which is
+    renamed into place; then latest.json points at it and only the newest ``keep`` remain."""
     run_dir = Path(run_dir)
     name = f"step_{step:06d}"
     final = run_dir / name
     tmp = run_dir / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    # the sensor config travels with the model: deployment must render exactly what it trained on
-    write_json_atomic(tmp / "config.json", {
-        "format": CHECKPOINT_FORMAT, "model": model.cfg.to_dict(), "sensors": sensors,
-    })
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-              str(tmp / "model.safetensors"))
-    tensors, optim_meta = _optimizer_tensors(optimizer)
-    tensors["rng.torch"] = torch.get_rng_state()
-    save_file(tensors, str(tmp / "training_state.safetensors"))
-    write_json_atomic(tmp / "training_state.json", {
-        "step": step, "optimizer": optim_meta,
-        "scheduler": scheduler.state_dict() if scheduler is not None else None, **extra_state,
-    })
-    write_json_atomic(tmp / "provenance.json", provenance_info)
+    write(tmp)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
@@ -130,6 +132,25 @@ def save_checkpoint(
     for p in old[: max(0, len(old) - (keep - 1))]:
         shutil.rmtree(p, ignore_errors=True)
     return final
+
+
+def save_checkpoint(
+    run_dir: str | os.PathLike, model: WorldModel, optimizer: torch.optim.Optimizer, scheduler, step: int,
+    extra_state: dict, provenance_info: dict, keep: int = 2, sensors: dict | None = None,
+) -> Path:
+    """Write RUN/step_XXXXXX atomically, point latest.json at it, keep the newest ``keep``."""
+
+    def write(tmp: Path) -> None:
+        # the sensor config travels with the model: deployment must render exactly what it trained on
+        write_json_atomic(tmp / "config.json", {
+            "format": CHECKPOINT_FORMAT, "model": model.cfg.to_dict(), "sensors": sensors,
+        })
+        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+                  str(tmp / "model.safetensors"))
+        write_training_state(tmp, optimizer, scheduler, step, extra_state)
+        write_json_atomic(tmp / "provenance.json", provenance_info)
+
+    return write_step_folder(run_dir, step, write, keep)
 
 
 def resolve_checkpoint(path: str | os.PathLike) -> Path:

@@ -309,17 +309,4 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
             )
     if bar is not None:
         bar.close()
-    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-    summary = {
-        "run": str(run),
-        "steps": cfg.steps,
-        "steps_this_call": cfg.steps - start,
-        "wall_s": wall,
-        "s_per_step": wall / max(1, cfg.steps - start),
-        # CPU seconds of this process per step: the cost on an unloaded machine, whatever the load
-        "cpu_s_per_step": cpu / max(1, cfg.steps - start),
-        "final": values,
-        "checkpoint": str(last) if last else None,
-    }
-    atomic_write_json(run / "train_summary.json", summary)
-    return summary
+    return pr.write_summary(run, cfg.steps, start, t0, cpu0, values, last)

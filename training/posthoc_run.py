@@ -16,15 +16,14 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
+import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
-from wmgen.training.checkpoint import _optimizer_tensors
+from wmgen.training.checkpoint import write_step_folder, write_training_state
 
 from wmgen.errors import WmgenError
 from wmgen.fileio import atomic_write_json
@@ -115,29 +114,28 @@ def save_step(
 ) -> Path:
     """Write RUN/step_XXXXXX atomically (``write_model(tmp)`` adds the model files), point
     latest.json at it, keep the newest ``keep`` step folders."""
-    name = f"step_{step:06d}"
-    final, tmp = run / name, run / f".{name}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    write_model(tmp)
-    tensors, optim_meta = _optimizer_tensors(optimizer)
-    tensors["rng.torch"] = torch.get_rng_state()
-    tensors.update(extra_tensors or {})
-    save_file(tensors, str(tmp / "training_state.safetensors"))
-    atomic_write_json(
-        tmp / "training_state.json",
-        {
-            "step": step,
-            "optimizer": optim_meta,
-            "scheduler": scheduler.state_dict() if scheduler is not None else None,
-            **extra_state,
-        },
-    )
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    atomic_write_json(run / "latest.json", {"checkpoint": name, "step": step})
-    old = sorted(p for p in run.glob("step_*") if p.is_dir() and p.name != name)
-    for p in old[: max(0, len(old) - (keep - 1))]:
-        shutil.rmtree(p, ignore_errors=True)
-    return final
+
+    def write(tmp: Path) -> None:
+        write_model(tmp)
+        write_training_state(tmp, optimizer, scheduler, step, extra_state, extra_tensors)
+
+    return write_step_folder(run, step, write, keep)
+
+
+def write_summary(run: Path, steps: int, start: int, t0: float, cpu0: float, final: dict, last) -> dict:
+    """RUN/train_summary.json for a run that went from step ``start`` to ``steps``, timed
+    from ``t0`` (perf_counter) and ``cpu0`` (process_time); returns it."""
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    summary = {
+        "run": str(run),
+        "steps": steps,
+        "steps_this_call": steps - start,
+        "wall_s": wall,
+        "s_per_step": wall / max(1, steps - start),
+        # CPU seconds of this process per step: the cost on an unloaded machine, whatever the load
+        "cpu_s_per_step": cpu / max(1, steps - start),
+        "final": final,
+        "checkpoint": str(last) if last else None,
+    }
+    atomic_write_json(run / "train_summary.json", summary)
+    return summary

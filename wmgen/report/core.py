@@ -10,10 +10,6 @@ the studio's action-script grammar.
 from __future__ import annotations
 
 import base64
-import contextlib
-import importlib
-import os
-import sys
 import tempfile
 from pathlib import Path
 
@@ -41,35 +37,6 @@ PUSH_SCRIPTS = {
 PUSH_STEPS = {"left": 3, "right": 3, "brake": 6, "hold": 0}  # imagined steps the push lasts
 
 
-def studio(module: str, name: str):
-    """``wmgen.studio.<module>.<name>`` if the studio provides it, else None."""
-    try:
-        mod = importlib.import_module(f"wmgen.studio.{module}")
-    except ImportError:
-        return None
-    return getattr(mod, name, None)
-
-
-# ----------------------------------------------------------------------------- quality
-
-
-def psnr(pred: np.ndarray, target: np.ndarray) -> float:
-    """PSNR [dB] of two uint8 (or [0, 255] float) images of the same shape."""
-    mse = float(np.mean((np.asarray(pred, np.float64) - np.asarray(target, np.float64)) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(255.0**2 / mse)
-
-
-def bev_miou(pred: np.ndarray, target: np.ndarray, classes: int) -> tuple[float, list[float | None]]:
-    """(mIoU over the classes present in either raster, per-class IoU or None if absent)."""
-    ious: list[float | None] = []
-    for c in range(classes):
-        p, t = pred == c, target == c
-        union = np.logical_or(p, t).sum()
-        ious.append(None if union == 0 else float(np.logical_and(p, t).sum() / union))
-    present = [v for v in ious if v is not None]
-    return (float(np.mean(present)) if present else 0.0), ious
-
-
 # ----------------------------------------------------------------------------- encoding
 
 
@@ -83,48 +50,15 @@ def png_data_uri(img: np.ndarray) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-@contextlib.contextmanager
-def _quiet_stderr():
-    """Silence file descriptor 2 for a moment: FFmpeg prints a harmless tag warning for VP8
-    in WebM when the writer opens (the file is fine; ``isOpened`` is still checked)."""
-    try:
-        fd = sys.stderr.fileno()
-    except (AttributeError, OSError, ValueError):  # captured stderr (pytest): nothing to silence
-        yield
-        return
-    sys.stderr.flush()
-    saved, null = os.dup(fd), os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(null, fd)
-        yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(null)
-
-
 def webm_bytes(frames: np.ndarray, fps: int = 10) -> bytes:
     """(N, H, W, 3) uint8 RGB frames encoded as a VP8 WebM (plays in browsers)."""
-    import cv2
+    from wmgen.studio.render import write_video
 
-    frames = np.asarray(frames)
-    h, w = frames.shape[1:3]
     with tempfile.TemporaryDirectory(prefix="wmgen-report-") as tmp:
-        path = os.path.join(tmp, "clip.webm")
-        with _quiet_stderr():
-            writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"VP80"), float(fps), (w, h))
-        if not writer.isOpened():
-            raise RuntimeError("OpenCV could not open a VP8 WebM writer (opencv-python-headless needed)")
-        for f in frames:
-            writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
-        writer.release()
-        return Path(path).read_bytes()
+        return write_video(Path(tmp) / "clip.webm", frames, fps).read_bytes()
 
 
 def webm_data_uri(frames: np.ndarray, fps: int = 10) -> str:
     return "data:video/webm;base64," + base64.b64encode(webm_bytes(frames, fps)).decode("ascii")
 
 
-def upscale(img: np.ndarray, scale: int) -> np.ndarray:
-    """Nearest-neighbour upscale of an (H, W, 3) image by an integer factor."""
-    return np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)

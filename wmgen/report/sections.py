@@ -41,6 +41,7 @@ def reconstruction(ctx) -> tuple[dict, dict]:
     from wmgen.report import core, plots
     from wmgen.report.media import real_decoded_panel
     from wmgen.sim.config import BEV_CLASSES
+    from wmgen.studio import quality
 
     sec = _section(
         "reconstruction", "Reconstruction: real vs decoded",
@@ -53,8 +54,10 @@ def reconstruction(ctx) -> tuple[dict, dict]:
     per_class: dict[str, list[float]] = {c: [] for c in BEV_CLASSES}
     for v in ctx.views:
         real = v.ep.rgb[:, 0]
-        ps = np.array([core.psnr(v.dec_rgb[t], real[t]) for t in range(v.ep.frames)])
-        ious = [core.bev_miou(v.dec_bev[t], v.ep.bev[t], len(BEV_CLASSES)) for t in range(v.ep.frames)]
+        ps = np.array([quality.psnr(v.dec_rgb[t], real[t], max_db=None) for t in range(v.ep.frames)])
+        ious = [quality.bev_iou(v.dec_bev[t], v.ep.bev[t], BEV_CLASSES) for t in range(v.ep.frames)]
+        # a frame always has some class present, so miou is never None here
+        ious = [(iou["miou"], list(iou["per_class"].values())) for iou in ious]
         miou = np.array([m for m, _ in ious])
         if not v.heldout_appearance:
             for _, cls in ious:

@@ -19,7 +19,9 @@ not play it). ``write_png`` writes one image atomically. ``read_video`` reads on
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -240,6 +242,25 @@ def _even(frame: np.ndarray, h: int, w: int) -> np.ndarray:
     return np.pad(frame, [(0, h - frame.shape[0]), (0, w - frame.shape[1]), (0, 0)])
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Silence file descriptor 2 for a moment (isOpened is still checked after it)."""
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # captured stderr (pytest): nothing to silence
+        yield
+        return
+    sys.stderr.flush()
+    saved, null = os.dup(fd), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(null)
+
+
 def write_video(path: str | os.PathLike, frames, fps: float = 10.0) -> Path:
     """Write frames (N, H, W, 3) RGB (uint8, or float in [0, 1]) to ``.webm`` (VP8) or ``.mp4``
     (mp4v), atomically. Odd sizes are padded by one pixel (the codecs need even sizes)."""
@@ -261,9 +282,10 @@ def write_video(path: str | os.PathLike, frames, fps: float = 10.0) -> Path:
     tmp = path.with_name(
         f".{path.stem}.{os.getpid()}.tmp{suffix}"
     )  # same extension: cv2 picks the container by it
-    writer = cv2.VideoWriter(
-        str(tmp), cv2.VideoWriter_fourcc(*_CODECS[suffix]), float(fps), (w2, h2)
-    )
+    with _quiet_stderr():  # FFmpeg prints a harmless VP80 tag warning as the writer opens
+        writer = cv2.VideoWriter(
+            str(tmp), cv2.VideoWriter_fourcc(*_CODECS[suffix]), float(fps), (w2, h2)
+        )
     if not writer.isOpened():
         tmp.unlink(missing_ok=True)
         raise WmgenError(
