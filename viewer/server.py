@@ -26,6 +26,7 @@ import signal
 import socket
 import threading
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -161,14 +162,19 @@ class ViewerServer:
             self.server = None
         self._stopped.set()
 
-    def serve_forever(self) -> None:
-        """Block until SIGTERM / Ctrl-C (or ``stop()`` from another thread), then stop."""
+    def serve_forever(self, on_ready: Callable[[], None] | None = None) -> None:
+        """Block until SIGTERM / Ctrl-C (or ``stop()`` from another thread), then stop.
+
+        ``on_ready`` runs once the signal handlers are installed: announce the URL there, so
+        a signal sent as soon as the URL is seen already stops the server cleanly."""
 
         def _handler(signum, frame):  # viser alone ignores SIGTERM (PROBE.md)
             self._stopped.set()
 
         old = {s: signal.signal(s, _handler) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
+            if on_ready is not None:
+                on_ready()
             while not self._stopped.wait(0.5):
                 pass
         finally:

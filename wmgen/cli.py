@@ -209,8 +209,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         print(f"warning: --host {cfg.host}: the viewer is reachable from the network "
               "(no authentication)", file=sys.stderr)
     url = app.start()
-    print(f"wmgen view: open {url} (Ctrl-C or SIGTERM stops it)", flush=True)
-    app.serve_forever()
+    app.serve_forever(on_ready=lambda: print(f"wmgen view: open {url} (Ctrl-C or SIGTERM stops it)", flush=True))
     print("wmgen view: stopped", flush=True)
     return 0
 

@@ -189,5 +189,4 @@ def _serve(checkpoint: str, port: int) -> None:
         raise WmgenError(f"the viewer cannot start ({e}); rerun with --no-serve, or install wmgen's viewer extra") from e
     app = ViewerServer(ViewConfig(checkpoint=checkpoint, port=port))
     url = app.start()
-    print(f"wmgen viewer: open {url} (Ctrl-C or SIGTERM stops it)", flush=True)
-    app.serve_forever()
+    app.serve_forever(on_ready=lambda: print(f"wmgen viewer: open {url} (Ctrl-C or SIGTERM stops it)", flush=True))
