@@ -90,3 +90,37 @@ def test_modulated_conv_equals_stylegan2_per_sample_weights():
     ref = F.conv2d(x.reshape(1, 32, 9, 9), weight.reshape(24, 8, 3, 3), padding=1, groups=4)
     ref = ref.reshape(4, 6, 9, 9) + conv.bias[None, :, None, None]
     assert torch.allclose(conv(x, w), ref, atol=1e-5)
+
+
+def test_stylegan_spatial_input_and_skip():
+    """spatial_input makes the first layer's grid depend on z; skip makes every scale's output
+    a residual over the upsampled coarser one. Both train."""
+    import torch.nn.functional as F
+
+    z, rgb, bev = _targets()
+    torch.manual_seed(0)
+    dec = build_decoder("stylegan", SPEC, {**SMALL["stylegan"], "spatial_input": True, "skip": True})
+    branch = dec.bev_branch
+    w = dec.mapping(z.flatten(0, 1))
+    grid = branch.base(w).view(-1, *branch.const.shape[1:])
+    assert not torch.allclose(grid[0], grid[1])  # the grid differs between latents
+    x = branch.const + grid
+    outs, expected = branch(w), []
+    for block, head in zip(branch.blocks, branch.heads):
+        x = block(x, w)
+        y = head(x, w)
+        if expected:
+            y = y + F.interpolate(expected[-1], size=y.shape[-2:], mode="bilinear", align_corners=False)
+        expected.append(y)
+    assert len(outs) == len(expected) > 1
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(outs, expected))
+    plain = build_decoder("stylegan", SPEC, SMALL["stylegan"])
+    assert plain.bev_branch.base is None and not plain.bev_branch.skip
+    opt = torch.optim.Adam(dec.parameters(), lr=1e-2)
+    before, _ = dec.loss(z, rgb, bev)
+    for _ in range(5):
+        loss, _ = dec.loss(z, rgb, bev)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert dec.loss(z, rgb, bev)[0] < before

@@ -157,6 +157,9 @@ def test_presets_and_dotted_overrides():
     cfg = model_preset("tiny", **{"switch_prob": 0.3, "rssm.state_dim": 8, "decoder_config.style_dim": 8})
     assert cfg.switch_prob == 0.3 and cfg.rssm.state_dim == 8 and cfg.decoder_config["style_dim"] == 8
     assert cfg.decoder_config["base_channels"] == 32  # the rest of the dict is kept
+    # fields that are checked against each other can be given in any order
+    cfg = model_preset("tiny", **{"rssm.init_std": 0.05, "rssm.min_std": 0.01})
+    assert (cfg.rssm.init_std, cfg.rssm.min_std) == (0.05, 0.01)
     with pytest.raises(ValueError, match="unknown model config field 'nope'"):
         model_preset("tiny", **{"rssm.nope": 1})
     with pytest.raises(ValueError, match="patch size"):

@@ -17,6 +17,14 @@ class StyleGANConfig:
     bev_weight: float = 1.0
     # off-road, road, lane marking, vehicle, ego: thin and small classes count more
     bev_class_weights: tuple[float, ...] | None = (1.0, 1.0, 2.0, 3.0, 1.0)
+    # The style only rescales channels, so with a z-independent constant every spatial layout
+    # (where the lane lines and the other cars are) has to be built from channel mixes of fixed
+    # feature maps: slow to learn. ``spatial_input`` adds a linear map w → base grid to the constant,
+    # so the layout can depend on z from the first layer.
+    spatial_input: bool = False
+    # StyleGAN2's "skip" generator: each scale's output adds the upsampled output of the scale
+    # below, so the finest image is a sum of coarse-to-fine residuals.
+    skip: bool = False
 
     def __post_init__(self) -> None:
         if self.mapping_layers < 1:

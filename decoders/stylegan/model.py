@@ -5,7 +5,9 @@ head at every scale so the ELBO supervises coarse and fine detail alike.
 z (B, T, L) → mapping MLP → style w → two synthesis branches (camera RGB, BEV
 logits), each: learned constant (C, h0, w0) → [×2 upsample, 2 modulated 3×3 convs]×k
 → 1×1 heads at every scale. Frames decode independently; the history inside z
-carries the time context.
+carries the time context. Two options for short trainings (config): ``spatial_input``
+adds a linear map of w to the constant, and ``skip`` makes each scale's head a residual
+over the upsampled coarser output (StyleGAN2's skip generator).
 """
 
 from __future__ import annotations
@@ -75,6 +77,8 @@ class SynthesisBranch(nn.Module):
         k, h0, w0 = upsample_plan(height, width)
         chans = [max(cfg.min_channels, cfg.base_channels // 2 ** (i // 2)) for i in range(k + 1)]
         self.const = nn.Parameter(torch.randn(1, chans[0], h0, w0))
+        self.base = nn.Linear(style_dim, chans[0] * h0 * w0) if cfg.spatial_input else None
+        self.skip = cfg.skip
         self.blocks = nn.ModuleList(
             StyleBlock(chans[max(i - 1, 0)], chans[i], style_dim, upsample=i > 0) for i in range(k + 1)
         )
@@ -83,10 +87,15 @@ class SynthesisBranch(nn.Module):
     def forward(self, w: torch.Tensor) -> list[torch.Tensor]:
         """w (N, style) → outputs at every scale, coarse to fine: [(N, out, h_i, w_i)]."""
         x = self.const.expand(w.shape[0], -1, -1, -1)
-        outs = []
+        if self.base is not None:
+            x = x + self.base(w).view(-1, *self.const.shape[1:])
+        outs: list[torch.Tensor] = []
         for block, head in zip(self.blocks, self.heads):
             x = block(x, w)
-            outs.append(head(x, w))
+            y = head(x, w)
+            if self.skip and outs:
+                y = y + F.interpolate(outs[-1], size=y.shape[-2:], mode="bilinear", align_corners=False)
+            outs.append(y)
         return outs
 
 

@@ -84,20 +84,30 @@ def model_preset(name: str, sensors: SensorConfig | None = None, **overrides) ->
 
 def apply_overrides(cfg, overrides: dict):
     """Dataclass ``cfg`` with fields replaced; dotted keys reach nested configs
-    (``encoder.featurizer_weights``, ``rssm.state_dim``, ``decoder_config.style_dim``)."""
+    (``encoder.featurizer_weights``, ``rssm.state_dim``, ``decoder_config.style_dim``).
+
+    The fields of one config are replaced together, so checks that relate two fields
+    (``rssm.init_std`` > ``rssm.min_std``) see the final values whatever the order given."""
+    changes: dict = {}
+    nested: dict[str, dict] = {}
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
         if not is_dataclass(cfg) or head not in {f.name for f in fields(cfg)}:
             names = ", ".join(f.name for f in fields(cfg)) if is_dataclass(cfg) else "-"
             raise ValueError(f"unknown model config field {key!r}; fields here: {names}")
-        current = getattr(cfg, head)
         if rest:
-            if isinstance(current, dict):
-                value = {**current, **_nest(rest, value)}
-            else:
-                value = apply_overrides(current, {rest: value})
-        cfg = replace(cfg, **{head: value})
-    return cfg
+            nested.setdefault(head, {})[rest] = value
+        else:
+            changes[head] = value
+    for head, sub in nested.items():
+        current = changes.get(head, getattr(cfg, head))
+        if isinstance(current, dict):
+            for rest, value in sub.items():
+                current = {**current, **_nest(rest, value)}
+        else:
+            current = apply_overrides(current, sub)
+        changes[head] = current
+    return replace(cfg, **changes) if changes else cfg
 
 
 def _nest(dotted: str, value) -> dict:
