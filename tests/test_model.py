@@ -118,6 +118,29 @@ def test_policy_kl_grad_scales_the_kl_gradient_into_the_policy():
         _policy_grad_from_kl("wm", policy_kl_grad=1.5)
 
 
+def test_history_kl_grad_cuts_the_kl_gradient_into_the_representation_only():
+    from wmgen.model.world_model import LossConfig
+
+    def grads(**loss):
+        torch.manual_seed(0)
+        model = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(kl_rep=0.0, **loss)))
+        _, terms = model.loss(fake_batch())
+        model.zero_grad()
+        terms["kl"].backward()
+        norm = lambda m: sum(p.grad.abs().sum().item() for p in m.parameters() if p.grad is not None)
+        return norm(model.rssm.gru) + norm(model.encoder), norm(model.policy), norm(model.rssm.prior_head)
+
+    rep, pol, prior = grads()
+    rep0, pol0, prior0 = grads(history_kl_grad=0.0)
+    # only the path through a_{t-1} and the policy's inputs is left ...
+    assert rep > 0 and 0 < rep0 < 0.05 * rep
+    assert grads(history_kl_grad=0.0, policy_kl_grad=0.0)[0] == 0.0  # ... and it is the only one
+    assert pol0 == pytest.approx(pol, rel=1e-5) and pol > 0  # the policy's, through a_{t-1}, is kept
+    assert prior0 == pytest.approx(prior, rel=1e-5)  # the prior trains as before
+    with pytest.raises(ValueError, match="history_kl_grad"):
+        grads(history_kl_grad=-0.5)
+
+
 def test_bc_mode_is_deterministic_and_has_no_kl():
     torch.manual_seed(0)
     model = WorldModel(tiny_config(mode="bc"))

@@ -60,6 +60,14 @@ class LossConfig:
     # BC 0.03 with the same network; docs/results.md). 0 = the world model is only an auxiliary
     # task of the shared encoder/history; values between scale the gradient.
     policy_kl_grad: float = 1.0
+    # Scale of the same KL's gradient into H_{t-1} (the prior's other input), and through it into
+    # the GRU, the earlier posterior samples and the encoder. 1 = the paper. In the small preset
+    # this path carried ~40x the action loss's gradient into the GRU and ~7x into the posterior
+    # head, and it drove them to a predictable, uninformative state (KL -> 0.6 nats, policy
+    # constant); 0 leaves the representation to the reconstruction and action terms (as in BC)
+    # while the KL still trains the prior and, through a_{t-1}, the policy (and, through the
+    # policy's inputs, a little of the representation: 0.8 % of it in the tiny test model).
+    history_kl_grad: float = 1.0
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
     # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
     decode_frames: int | None = None
@@ -67,8 +75,9 @@ class LossConfig:
     def __post_init__(self) -> None:
         if self.free_nats < 0 or self.free_nats_dyn < 0:
             raise ValueError(f"loss.free_nats/free_nats_dyn must be >= 0, got {self.free_nats}/{self.free_nats_dyn}")
-        if not 0.0 <= self.policy_kl_grad <= 1.0:
-            raise ValueError(f"loss.policy_kl_grad must be in [0, 1], got {self.policy_kl_grad}")
+        for name in ("policy_kl_grad", "history_kl_grad"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"loss.{name} must be in [0, 1], got {getattr(self, name)}")
         if self.decode_frames is not None and self.decode_frames < 1:
             raise ValueError(f"loss.decode_frames must be >= 1 or None, got {self.decode_frames}")
 
@@ -149,6 +158,13 @@ class Rollout:
         return torch.cat([self.states, self.histories], dim=-1)
 
 
+def _scale_grad(x: torch.Tensor, k: float) -> torch.Tensor:
+    """x with its gradient scaled by k (the value is unchanged)."""
+    if k == 1.0 or not x.requires_grad:
+        return x
+    return x.detach() if k == 0.0 else x.detach() + k * (x - x.detach())
+
+
 def _stack(gs: list[Gaussian]) -> Gaussian:
     return Gaussian(torch.stack([g.mean for g in gs], 1), torch.stack([g.std for g in gs], 1))
 
@@ -182,10 +198,7 @@ class WorldModel(nn.Module):
     def _to_prior(self, a: torch.Tensor) -> torch.Tensor:
         """The policy's action as the next prior's input, its gradient scaled by
         ``loss.policy_kl_grad`` (the value is unchanged)."""
-        k = self.cfg.loss.policy_kl_grad
-        if k == 1.0 or not a.requires_grad:
-            return a
-        return a.detach() if k == 0.0 else a.detach() + k * (a - a.detach())
+        return _scale_grad(a, self.cfg.loss.policy_kl_grad)
 
     # ------------------------------------------------------------------ training-time filtering
 
@@ -217,7 +230,7 @@ class WorldModel(nn.Module):
             if bc:
                 s = post.mean
             else:
-                prior = self.rssm.prior(h, a_policy)
+                prior = self.rssm.prior(_scale_grad(h, self.cfg.loss.history_kl_grad), a_policy)
                 priors.append(prior)
                 s = post.rsample(generator) if sample else post.mean
                 if p_switch > 0 and t > 0:
