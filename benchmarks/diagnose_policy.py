@@ -7,7 +7,10 @@ far beyond any run's length), with the posterior means (``observe(sample=False)`
 * input sensitivity: how far the action moves when the policy's s_t (or H_{t-1}) is swapped
   between random frames of the batch, the other input kept — a policy that ignores its
   latent barely moves;
-* the posterior's mean std, the spread of its means across frames, and the prior's std.
+* the posterior's mean std, the spread of its means across frames, and the prior's std;
+* with ``--grad-sources``: for each term of the training loss (a training-mode forward, as
+  ``wmgen train`` does it), the norm of its gradient in each module — which term shapes which
+  part of the network.
 
     python benchmarks/diagnose_policy.py --data data/small256 checkpoints/small-bc checkpoints/small-wm
 
@@ -69,18 +72,56 @@ def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch
     }
 
 
+MODULES = {
+    "encoder": lambda m: m.encoder, "posterior": lambda m: m.rssm.posterior_head,
+    "prior": lambda m: m.rssm.prior_head, "gru": lambda m: m.rssm.gru, "policy": lambda m: m.policy,
+    "decoder": lambda m: m.decoder,
+}
+
+
+def gradient_sources(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch_size: int) -> dict:
+    """{loss term: {module: mean gradient norm}} over ``batches`` training-mode batches."""
+    model, _ = load_model(checkpoint)
+    model.train()
+    sampler = StepSampler(len(dataset), batch_size, 10**9, 0, 0, 0, 1)
+    sums: dict[str, dict[str, float]] = {}
+    for k in range(batches):
+        items = [dataset[i] for i in sampler.indices(2 * 10**6 + k)]
+        b = {key: torch.stack([it[key] for it in items]) for key in items[0]}
+        _, terms = model.loss(b, torch.Generator().manual_seed(k))
+        names = [n for n, t in terms.items() if t.requires_grad]
+        for n in names:
+            model.zero_grad()
+            terms[n].backward(retain_graph=n != names[-1])
+            row = sums.setdefault(n, {})
+            for mod, get in MODULES.items():
+                g = [p.grad for p in get(model).parameters() if p.grad is not None]
+                norm = float(torch.sqrt(sum((x.double() ** 2).sum() for x in g))) if g else 0.0
+                row[mod] = row.get(mod, 0.0) + norm / batches
+    return sums
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoints", nargs="+", help="run or step folders written by `wmgen train`")
     p.add_argument("--data", required=True, help="dataset directory (e.g. the training data)")
     p.add_argument("--batches", type=int, default=30)
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--grad-sources", action="store_true",
+                   help="also measure each loss term's gradient norm per module (training-mode forward)")
     p.add_argument("--out", default="benchmarks/results/policy_diagnostics.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     np.random.seed(0)
     dataset = EpisodeWindowDataset(args.data, window=12, stride=2)
     results = [diagnose(c, dataset, args.batches, args.batch_size) for c in args.checkpoints]
+    if args.grad_sources:
+        for r in results:
+            r["gradient_norms"] = gradient_sources(r["checkpoint"], dataset, min(args.batches, 4), args.batch_size)
+            print(f"{r['checkpoint']}: gradient norm of each loss term in each module")
+            print("  " + " " * 8 + "".join(f"{m:>11s}" for m in MODULES))
+            for term, row in r["gradient_norms"].items():
+                print(f"  {term:8s}" + "".join(f"{row[m]:11.4f}" for m in MODULES))
     for r in results:
         print(
             f"{r['checkpoint']} ({r['mode']}): L1 steer {r['action_l1']['steering']:.3f} "

@@ -5,6 +5,7 @@
 #
 #   benchmarks/study.sh [OUT_DIR]          (default: benchmarks/results/study)
 #   WM=runs/x BC=runs/y EXPERT=0 benchmarks/study.sh   other checkpoints; reuse the expert rows
+#   MODELS=wm EXPERT=0 benchmarks/study.sh              rerun only the world model's rows
 #
 # Shipped checkpoints: checkpoints/small-wm, checkpoints/small-bc (see checkpoints/README.md).
 set -euo pipefail
@@ -23,7 +24,7 @@ if [ "${EXPERT:-1}" = 1 ] || [ ! -f "$OUT/expert-intersection.json" ]; then
   $W eval --expert $COMMON --disturb "$PUSH" --out "$OUT/expert-push.json" > /dev/null
   $W eval --expert $COMMON --scenarios intersection --out "$OUT/expert-intersection.json" > /dev/null
 fi
-for m in bc wm; do
+for m in ${MODELS:-bc wm}; do
   ck=$([ $m = wm ] && echo "$WM" || echo "$BC")
   $W eval --checkpoint "$ck" $COMMON --out "$OUT/$m-clean.json" > /dev/null
   $W eval --checkpoint "$ck" $COMMON --disturb "$PUSH" --out "$OUT/$m-push.json" > /dev/null

@@ -37,8 +37,12 @@ MODEL_PRESETS: dict[str, WorldModelConfig] = {
             dim=96, heads=8, blocks=4, obs_dim=128, route_grid=16,
         ),
         rssm=RSSMConfig(state_dim=64, history_dim=128, hidden_dim=128, action_embed_dim=16),
-        policy=PolicyConfig(hidden_dim=128),
-        loss=LossConfig(decode_frames=4),
+        # The shipped small checkpoints' settings (checkpoints/README.md, docs/results.md): the
+        # policy reads [s_t, H_t-1]; the action L1 weighted 10 (at 1 it was ~3 % of the loss); the
+        # KL weighted 0.01 (at 1 the posterior collapsed and the wm policy's acceleration was a
+        # constant: driving score 43.8 against 65.9 at 0.01).
+        policy=PolicyConfig(hidden_dim=128, use_history=True),
+        loss=LossConfig(decode_frames=4, action_weight=10.0, kl_weight=0.01),
         decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16},
         image_size=64, bev_size=64,
     ),
