@@ -1,4 +1,5 @@
-"""benchmarks/diagnose_policy.py on the tiny checkpoint: every number is there and finite."""
+"""The diagnostic scripts in benchmarks/ on the tiny checkpoint: diagnose_policy.py (every
+number there and finite) and decoder_figure.py (the picture is written, one row per decoder)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ import math
 from pathlib import Path
 
 
-def _load():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "diagnose_policy.py"
-    spec = importlib.util.spec_from_file_location("diagnose_policy", path)
+def _load(name: str = "diagnose_policy"):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -28,3 +29,16 @@ def test_diagnose_policy_with_gradient_sources(tiny_checkpoint, tiny_dataset, tm
     assert {"rgb", "bev", "action", "kl"} <= set(grads)
     assert grads["action"]["policy"] > 0 and grads["action"]["decoder"] == 0.0  # the action term skips the decoder
     assert grads["kl"]["prior"] > 0 and grads["kl"]["decoder"] == 0.0  # nor does the KL
+
+
+def test_decoder_figure(tiny_checkpoint, tiny_dataset, tmp_path):
+    import cv2
+
+    out = tmp_path / "fig.png"
+    fig = _load("decoder_figure")
+    assert fig.main(["--checkpoint", str(tiny_checkpoint), "--data", str(tiny_dataset), "--frames", "0,2",
+                     "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    # rows: real camera, stylegan RGB, real BEV, stylegan BEV, + the footer; 2 frames across
+    assert img.shape == (4 * (fig.TILE + fig.LABEL) + fig.LABEL, 2 * fig.TILE, 3)
+    assert not (tmp_path / ".fig.png.tmp").exists()
