@@ -216,3 +216,26 @@ def test_rssm_init_std_sets_both_heads_sigma_at_initialisation():
         assert g.std.mean().item() == pytest.approx(0.1, rel=0.3)
     with pytest.raises(ValueError, match="init_std"):
         RSSMConfig(min_std=0.1, init_std=0.05)
+
+
+@pytest.mark.parametrize("mode", ["wm", "bc"])
+def test_small_preset_is_the_shipped_models_config(mode):
+    """`wmgen train --preset small --mode M` builds exactly the shipped checkpoint's network and
+    loss (checkpoints/README.md: the commands there reproduce the shipped models)."""
+    import json
+    from dataclasses import replace
+    from pathlib import Path
+
+    from wmgen.model.presets import model_preset
+    from wmgen.model.world_model import WorldModelConfig
+    from wmgen.sim.config import SensorConfig
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / f"small-{mode}" / "config.json"
+    if not path.is_file():
+        pytest.skip(f"{path} is not in this checkout")
+    saved = json.loads(path.read_text())
+    shipped = WorldModelConfig.from_dict(saved["model"])
+    preset = replace(model_preset("small", SensorConfig.from_dict(saved["sensors"])), mode=mode)
+    if mode == "bc":  # bc has no KL: its weight is irrelevant (the bc checkpoint predates the 0.01)
+        preset = replace(preset, loss=replace(preset.loss, kl_weight=shipped.loss.kl_weight))
+    assert preset == shipped
