@@ -42,3 +42,14 @@ def test_decoder_figure(tiny_checkpoint, tiny_dataset, tmp_path):
     # rows: real camera, stylegan RGB, real BEV, stylegan BEV, + the footer; 2 frames across
     assert img.shape == (4 * (fig.TILE + fig.LABEL) + fig.LABEL, 2 * fig.TILE, 3)
     assert not (tmp_path / ".fig.png.tmp").exists()
+
+
+def test_decoder_capacity_runs_every_variant(tiny_dataset, tmp_path):
+    out = tmp_path / "cap.json"
+    cap = _load("decoder_capacity")
+    assert cap.main(["--data", str(tiny_dataset), "--frames", "4", "--steps", "2", "--batch-size", "2",
+                     "--latent-dim", "8", "--config", '{"style_dim": 8, "base_channels": 8, "min_channels": 8}',
+                     "--out", str(out)]) == 0
+    res = json.loads(out.read_text())["results"]
+    assert set(res) == set(cap.VARIANTS)
+    assert all(math.isfinite(r["psnr_db"]) and 0 <= r["bev_accuracy"] <= 1 for r in res.values())

@@ -61,12 +61,12 @@ class LossConfig:
     # task of the shared encoder/history; values between scale the gradient.
     policy_kl_grad: float = 1.0
     # Scale of the same KL's gradient into H_{t-1} (the prior's other input), and through it into
-    # the GRU, the earlier posterior samples and the encoder. 1 = the paper. In the small preset
-    # this path carried ~40x the action loss's gradient into the GRU and ~7x into the posterior
-    # head, and it drove them to a predictable, uninformative state (KL -> 0.6 nats, policy
-    # constant); 0 leaves the representation to the reconstruction and action terms (as in BC)
-    # while the KL still trains the prior and, through a_{t-1}, the policy (and, through the
-    # policy's inputs, a little of the representation: 0.8 % of it in the tiny test model).
+    # the GRU, the earlier posterior samples and the encoder. 1 = the paper. With kl_weight 1 the
+    # KL's gradient (both sides) was 15-23x the action term's in the encoder, posterior head and
+    # GRU of the small preset, and the representation collapsed (docs/results.md); 0 leaves the
+    # representation to the reconstruction and action terms (as in BC) while the KL still trains
+    # the prior and, through a_{t-1}, the policy (and, through the policy's inputs, a little of
+    # the representation: 0.8 % of it in the tiny test model).
     history_kl_grad: float = 1.0
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
     # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
