@@ -34,7 +34,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from wmgen.errors import WmgenError
-from wmgen.fileio import atomic_write_json, file_sha256
+from wmgen.fileio import atomic_write_json, file_sha256, latest_step
 from wmgen.model.world_model import WorldModel, WorldModelConfig
 
 CHECKPOINT_FORMAT = 1
@@ -156,12 +156,7 @@ def save_checkpoint(
 def resolve_checkpoint(path: str | os.PathLike) -> Path:
     """A checkpoint folder from a run dir (via latest.json) or a step_* folder."""
     path = Path(path)
-    if (path / "latest.json").is_file():
-        try:
-            name = json.loads((path / "latest.json").read_text())["checkpoint"]
-        except (json.JSONDecodeError, KeyError) as e:
-            raise CheckpointError(f"{path / 'latest.json'}: unreadable ({e}); point --checkpoint at a step_* folder") from e
-        path = path / name
+    path = latest_step(path, CheckpointError, "point --checkpoint at a step_* folder") or path
     if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
         raise CheckpointError(
             f"{path}: not a wmgen checkpoint (needs config.json and model.safetensors); "

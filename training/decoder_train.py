@@ -28,7 +28,7 @@ import torch
 from wmgen.training import posthoc_run as pr
 
 from wmgen.errors import WmgenError
-from wmgen.fileio import atomic_write_json, file_sha256
+from wmgen.fileio import atomic_write_json, file_sha256, latest_step
 
 WORLD_MODEL_FILE = "world_model.json"
 
@@ -85,9 +85,7 @@ def world_model_fingerprint(checkpoint: str | os.PathLike) -> dict:
 
 def resolve_decoder_folder(path: str | os.PathLike) -> Path:
     """A decoder folder from a train-decoder run (via latest.json) or the folder itself."""
-    path = Path(path)
-    if (path / "latest.json").is_file():
-        path = path / json.loads((path / "latest.json").read_text())["checkpoint"]
+    path = latest_step(path, ValueError, "point at a step_* folder") or Path(path)
     if not (path / "decoder.json").is_file():
         raise FileNotFoundError(
             f"{path}: not a decoder folder (decoder.json missing); give a run written by "

@@ -26,7 +26,7 @@ import torch
 from wmgen.training.checkpoint import write_step_folder, write_training_state
 
 from wmgen.errors import WmgenError
-from wmgen.fileio import atomic_write_json
+from wmgen.fileio import atomic_write_json, latest_step
 
 
 class RunError(WmgenError, ValueError):
@@ -59,15 +59,9 @@ def prepare_run(
                     f"({', '.join(f'{k}: {saved.get(k)!r} -> {now[k]!r}' for k in diff)}); "
                     "resume with the original arguments or train into a new --out"
                 )
-        if (run / "latest.json").is_file():
-            try:
-                ckpt = run / json.loads((run / "latest.json").read_text())["checkpoint"]
-            except (json.JSONDecodeError, KeyError) as e:
-                raise RunError(
-                    f"{run / 'latest.json'}: unreadable ({e}); delete the run or fix the file"
-                ) from e
-            if not ckpt.is_dir():
-                raise RunError(f"{run / 'latest.json'} points to {ckpt.name}, which is missing")
+        ckpt = latest_step(run, RunError, "delete the run or fix the file")
+        if ckpt is not None and not ckpt.is_dir():
+            raise RunError(f"{run / 'latest.json'} points to {ckpt.name}, which is missing")
     elif resume and not run.exists():
         raise FileNotFoundError(f"{run}: nothing to resume (the directory does not exist)")
     run.mkdir(parents=True, exist_ok=True)

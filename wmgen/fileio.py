@@ -37,6 +37,18 @@ def atomic_write_json(path: str | os.PathLike, data) -> None:
     atomic_write_text(path, json.dumps(data, indent=2, default=str) + "\n")
 
 
+def latest_step(run_dir: str | os.PathLike, error: type[Exception], fix: str) -> Path | None:
+    """The step folder ``RUN/latest.json`` points at (every trainer writes one), or None when
+    there is no latest.json; an unreadable one raises ``error`` naming the file and ``fix``."""
+    latest = Path(run_dir) / "latest.json"
+    if not latest.is_file():
+        return None
+    try:
+        return latest.parent / json.loads(latest.read_text())["checkpoint"]
+    except (json.JSONDecodeError, KeyError) as e:
+        raise error(f"{latest}: unreadable ({e}); {fix}") from e
+
+
 def file_sha256(path: str | os.PathLike, block: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

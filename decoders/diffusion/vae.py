@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from wmgen.errors import WmgenError
+from wmgen.fileio import latest_step
 
 VAE_WEIGHTS = "diffusion_pytorch_model.safetensors"
 
@@ -53,13 +54,9 @@ def resolve_vae_folder(path: str | os.PathLike) -> Path:
         raise VAEError(f"--vae {path}: the folder does not exist; {hint}")
     if not path.is_dir():
         raise VAEError(f"--vae {path}: not a folder; {hint}")
-    if (path / "latest.json").is_file():
-        try:
-            path = path / json.loads((path / "latest.json").read_text())["checkpoint"]
-        except (json.JSONDecodeError, KeyError) as e:
-            raise VAEError(
-                f"{path / 'latest.json'}: unreadable ({e}); point --vae at a step_* folder"
-            ) from e
+    step = latest_step(path, VAEError, "point --vae at a step_* folder")
+    if step is not None:
+        path = step
     elif not (path / "config.json").is_file() and (path / "vae" / "config.json").is_file():
         path = path / "vae"
     cfg_path = path / "config.json"
