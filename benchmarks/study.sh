@@ -40,6 +40,12 @@ done
   $W compare "$OUT/expert-clean.json" "$OUT/bc-heldout.json" "$OUT/wm-heldout.json"; echo
   echo "## Held-out appearance, with pushes"; $W compare "$OUT/expert-push.json" "$OUT/bc-heldout-push.json" "$OUT/wm-heldout-push.json"; echo
   echo "## Held-out scenario: intersection (no training drive saw one)"; $W compare "$OUT"/{expert,bc,wm}-intersection.json; echo
+  echo "## World model against behaviour cloning, drive by drive"
+  echo "Same drives (scenario, seed, appearance) for both; the interval is a 95 % bootstrap over the paired drives."
+  for c in clean push heldout heldout-push intersection; do
+    echo; echo "### $c"; $W compare --paired "$OUT/bc-$c.json" "$OUT/wm-$c.json" | sed -n '/^| Metric | World model/,$p'
+  done
+  echo
   echo "Wall time: $(( $(date +%s) - start )) s on $(nproc) CPU cores."
 } > "$OUT/tables.md"
 cat "$OUT/tables.md"

@@ -104,3 +104,49 @@ def test_bad_arguments_give_named_errors(tmp_path):
     with pytest.raises(CheckpointError, match="format 99"):
         load_model(other)
     assert main(["compare", str(tmp_path / "missing.json")]) == 2
+
+
+def _results(scores, pushes=None, disturb=""):
+    cfg = {"scenarios": ["highway"], "seeds": 1, "episodes": len(scores), "steps": 10, "appearance": "train",
+           "disturb": disturb}
+    drives = [{"scenario": "highway", "seed": i, "appearance": "clear", "driving_score": s, "route_completion": s,
+               "crashed": s < 1, "off_road": False, "pushes": [] if pushes is None else pushes[i]}
+              for i, s in enumerate(scores)]
+    return {"format": "wmgen-eval-v1", "config": cfg, "agent": {"kind": "bc"}, "summary": {}, "drives": drives}
+
+
+def test_paired_difference_on_hand_made_drives():
+    from wmgen.eval.table import paired_difference, paired_table
+
+    base = _results([0.5, 1.0, 0.6, 0.2], pushes=[[{"recovered": False}], [], [{"recovered": True}], [{"recovered": False}]])
+    other = _results([0.7, 1.0, 0.3, 0.6], pushes=[[{"recovered": True}], [{"recovered": True}], [], [{"recovered": True}]])
+    other["drives"] = other["drives"][::-1]  # pairing is by drive, not by position
+    p = paired_difference(base, other, "driving_score")
+    assert p["mean"] == pytest.approx((0.2 + 0.0 - 0.3 + 0.4) / 4)
+    assert (p["above"], p["level"], p["below"], p["n"]) == (2, 1, 1, 4)
+    assert p["lo"] <= p["mean"] <= p["hi"] and p["lo"] >= -0.3 and p["hi"] <= 0.4
+    assert paired_difference(base, other, "driving_score") == p  # seeded: the same interval every time
+    r = paired_difference(base, other, "recovery_rate")  # only drives where both reached a push
+    assert r["n"] == 2 and r["mean"] == pytest.approx(1.0)
+    same = paired_difference(base, base, "driving_score")
+    assert same["mean"] == 0.0 and same["lo"] == same["hi"] == 0.0 and same["level"] == 4
+    table = paired_table([base, other], ["A", "B"])
+    assert "| Driving score | +7.5 [" in table and "2/1/1 of 4" in table
+    assert "| Crash rate % | +0.0 [+0.0, +0.0]; 0/4/0 of 4 |" in table
+    safer = paired_table([base, _results([1.0] * 4)], ["A", "C"])  # three crashes fewer: better on 3 drives
+    assert "| Crash rate % | -75.0 [" in safer and "3/1/0 of 4" in safer
+    with pytest.raises(ValueError, match="config field 'disturb'"):
+        paired_difference(base, _results([0.1] * 4, disturb="30@5:3"), "driving_score")
+
+
+def test_compare_paired_cli(tmp_path, capsys):
+    from wmgen.cli import main
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(_results([0.5, 0.5])))
+    b.write_text(json.dumps(_results([1.0, 0.5])))
+    assert main(["compare", str(a), str(b), "--paired", "--names", "A,B"]) == 0
+    out = capsys.readouterr().out
+    assert "Paired by drive against A" in out and "+25.0 [+0.0, +50.0]; 1/1/0 of 2" in out
+    assert main(["compare", str(a), "--paired"]) == 2
+    assert "at least two results files" in capsys.readouterr().err

@@ -146,13 +146,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from wmgen.eval.table import comparison_table, load_results
+    from wmgen.eval.table import comparison_table, load_results, paired_table
 
     results = [load_results(p) for p in args.results]
     names = args.names.split(",") if args.names else None
     if names and len(names) != len(results):
         raise UserError(f"--names has {len(names)} entries for {len(results)} results files")
     print(comparison_table(results, names))
+    if args.paired:
+        if len(results) < 2:
+            raise UserError("--paired needs at least two results files: the first is the baseline")
+        try:
+            print()
+            print(paired_table(results, names))
+        except ValueError as e:
+            raise UserError(str(e)) from None
     return 0
 
 
@@ -369,6 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("compare", cmd_compare, "Print results files side by side (a table like the paper's Table II).")
     p.add_argument("results", nargs="+", help="results.json files written by `wmgen eval`")
     p.add_argument("--names", default=None, help="comma-separated column names (default: from the agents)")
+    p.add_argument("--paired", action="store_true",
+                   help="also compare every file with the first drive by drive: mean difference, 95%% bootstrap "
+                        "interval, drives better/level/worse")
 
     p = add("decoders", cmd_decoders, "List the registered decoders and whether their dependencies are installed.")
     p.add_argument("--json", action="store_true", help="machine-readable output")

@@ -1,10 +1,19 @@
 """Markdown tables of evaluation results, shaped like the paper's Table II (one column per
-agent: expert, BC, world model), and ``wmgen compare`` over several results files."""
+agent: expert, BC, world model), and ``wmgen compare`` over several results files.
+
+``paired_difference`` compares two agents drive by drive. Every eval drives the same
+plan (scenario, seed, appearance) for a given config, so the drives pair up. That
+removes the variance between drives, which dominates the mean ± std over seed groups.
+The table gives the mean difference, a 95 % bootstrap interval over the paired drives,
+and how many drives each agent did better on.
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+import numpy as np
 
 ROWS = [
     # (label, summary key, scale, format)
@@ -64,4 +73,75 @@ def comparison_table(results: list[dict], names: list[str] | None = None) -> str
         f"{cfg['episodes']} drives of {cfg['steps'] / 10:.0f} s; appearance: {cfg['appearance']}; "
         f"disturbances: {cfg['disturb'] or 'none'}; mean ± std over seed groups."
     )
+    return "\n".join(lines)
+
+
+# (label, per-drive key, scale, format, higher is better)
+PAIRED_ROWS = [
+    ("Driving score", "driving_score", 100.0, "{:+.1f}", True),
+    ("Route completion %", "route_completion", 100.0, "{:+.1f}", True),
+    ("Crash rate %", "crashed", 100.0, "{:+.1f}", False),
+    ("Off-road rate %", "off_road", 100.0, "{:+.1f}", False),
+    ("Recovered after push %", "recovery_rate", 100.0, "{:+.1f}", True),
+]
+PAIRING_FIELDS = ("scenarios", "seeds", "episodes", "steps", "appearance", "disturb")
+
+
+def _drive_key(d: dict) -> tuple:
+    return (d["scenario"], d["seed"], d["appearance"])
+
+
+def _drive_value(d: dict, key: str) -> float | None:
+    if key == "recovery_rate":
+        return float(np.mean([p["recovered"] for p in d["pushes"]])) if d["pushes"] else None
+    v = d.get(key)
+    return None if v is None else float(v)
+
+
+def paired_difference(base: dict, other: dict, key: str, n_boot: int = 10_000, seed: int = 0) -> dict:
+    """``other − base`` for one per-drive metric over the drives both results share.
+
+    Returns the mean difference, its 95 % percentile-bootstrap interval (drives resampled
+    with replacement, ``seed`` fixed so the table is reproducible), the number of pairs,
+    and how many pairs ``other`` is above / level with / below ``base`` on. Drives where
+    either value is missing (no push reached, say) are left out.
+    """
+    for f in PAIRING_FIELDS:
+        if base["config"].get(f) != other["config"].get(f):
+            raise ValueError(f"cannot pair drives: the results differ in config field {f!r} "
+                             f"({base['config'].get(f)!r} vs {other['config'].get(f)!r}); "
+                             "run both evals with the same --scenarios/--seeds/--episodes/--steps/--appearance/--disturb")
+    b = {_drive_key(d): _drive_value(d, key) for d in base["drives"]}
+    pairs = [(b[k], v) for d in other["drives"] if (k := _drive_key(d)) in b
+             and b[k] is not None and (v := _drive_value(d, key)) is not None]
+    if not pairs:
+        return {"mean": None, "lo": None, "hi": None, "n": 0, "above": 0, "level": 0, "below": 0}
+    diff = np.array([o - a for a, o in pairs])
+    rng = np.random.default_rng(seed)
+    boot = diff[rng.integers(0, len(diff), size=(n_boot, len(diff)))].mean(1)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return {"mean": float(diff.mean()), "lo": float(lo), "hi": float(hi), "n": int(len(diff)),
+            "above": int((diff > 1e-9).sum()), "level": int((np.abs(diff) <= 1e-9).sum()),
+            "below": int((diff < -1e-9).sum())}
+
+
+def paired_table(results: list[dict], names: list[str] | None = None) -> str:
+    """Each results file after the first against the first, drive by drive."""
+    names = names or [label(r) for r in results]
+    base, others = results[0], results[1:]
+    lines = [f"Paired by drive against {names[0]} (difference, 95 % bootstrap interval; "
+             "drives better / level / worse):", "",
+             "| Metric | " + " | ".join(names[1:]) + " |", "|---|" + "---|" * len(others)]
+    for title, key, scale, fmt, higher in PAIRED_ROWS:
+        cells = []
+        for r in others:
+            p = paired_difference(base, r, key)
+            if p["n"] == 0:
+                cells.append("–")
+                continue
+            better, worse = (p["above"], p["below"]) if higher else (p["below"], p["above"])
+            cells.append(f"{fmt.format(p['mean'] * scale)} [{fmt.format(p['lo'] * scale)}, "
+                         f"{fmt.format(p['hi'] * scale)}]; {better}/{p['level']}/{worse} of {p['n']}")
+        if any(c != "–" for c in cells):
+            lines.append(f"| {title} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
