@@ -1,5 +1,6 @@
 """The diagnostic scripts in benchmarks/ on the tiny checkpoint: diagnose_policy.py (every
-number there and finite) and decoder_figure.py (the picture is written, one row per decoder)."""
+number there and finite), decoder_figure.py (the picture is written, one row per decoder),
+decoder_capacity.py, probe_latent.py (its targets on a hand-made BEV) and expert_lookahead.py."""
 
 from __future__ import annotations
 
@@ -7,6 +8,9 @@ import importlib.util
 import json
 import math
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 
 def _load(name: str = "diagnose_policy"):
@@ -53,3 +57,47 @@ def test_decoder_capacity_runs_every_variant(tiny_dataset, tmp_path):
     res = json.loads(out.read_text())["results"]
     assert set(res) == set(cap.VARIANTS)
     assert all(math.isfinite(r["psnr_db"]) and 0 <= r["bev_accuracy"] <= 1 for r in res.values())
+
+
+def test_probe_targets_on_a_hand_made_bev():
+    probe = _load("probe_latent")
+    bev = np.zeros((2, 16, 16), np.int64)  # 0.5 m/px, ego centre at row 12 (ego_row 0.75)
+    bev[:, 11:14, 7:9] = probe.EGO  # ego front at row 11
+    bev[0, 3:5, 7:9] = probe.VEHICLE  # a car ahead, its rear at row 4: 6 free rows = 3 m
+    bev[1, 3:5, 1:3] = probe.VEHICLE  # a car in another lane: no leader, the gap is the reach (5.5 m)
+    bev[:, :, 4:12] = np.where(bev[:, :, 4:12] == 0, 1, bev[:, :, 4:12])  # road under the corridor
+    t = probe.scene_targets(bev, np.array([10.0, 20.0]), resolution=0.5, ego_row=0.75)
+    assert t["lead_gap_m"][:, 0].tolist() == [3.0, 5.5]
+    assert t["lead_within_15m"][:, 0].tolist() == [1.0, 1.0]
+    # the car's 4 cells (rows 3-4, cols 7-8) straddle 4 grid cells of 4x4 BEV cells: 1/16 of each
+    assert t["vehicles_4x4"].shape == (2, 16) and t["vehicles_4x4"][0, [1, 2, 5, 6]].tolist() == [1 / 16] * 4
+    assert t["vehicles_4x4"][0].sum() == 4 / 16
+    assert t["speed"][:, 0].tolist() == [10.0, 20.0]
+    y = np.random.default_rng(0).normal(size=(50, 2))
+    assert np.allclose(probe.r2(y, y), 1.0) and np.allclose(probe.r2(y, np.zeros_like(y) + y.mean(0)), 0.0)
+
+
+def test_probe_latent_runs_on_the_tiny_checkpoint(tiny_checkpoint, tiny_dataset, tmp_path):
+    out = tmp_path / "probes.json"
+    assert _load("probe_latent").main([str(tiny_checkpoint), "--train", str(tiny_dataset), "--test",
+                                       str(tiny_dataset), "--windows", "4", "--out", str(out)]) == 0
+    (r,) = json.loads(out.read_text())["results"]
+    assert set(r["probes"]) == {"s", "s+H", "pixels"} and r["test_frames"] == 48
+    assert r["probes"]["s"]["speed"] is not None and r["probes"]["s"]["speed"] <= 1.0
+
+
+def test_expert_lookahead(tmp_path):
+    look = _load("expert_lookahead")
+    # a 1.8 m car at 18 m, 64 px across 90°: focal 32 px -> 3.2 px
+    assert look.pixels_across(18.0, 64, 90.0) == pytest.approx(3.2)
+    drives = [{"accel": np.array([-2.0, -1.0, 0.0, -3.0]), "gap": np.array([10.0, 40.0, 5.0, np.inf])}]
+    s = look.summarise(drives, reach_m=24.0, width_px=64, fov_deg=90.0)
+    assert s["braking_frames"] == 3 and s["braking_leader_within_bev_reach"] == pytest.approx(1 / 3)
+    assert s["braking_leader_beyond_bev_reach"] == pytest.approx(1 / 3)
+    assert s["braking_no_leader"] == pytest.approx(1 / 3) and s["braking_leader_gap_median_m"] == 25.0
+    out = tmp_path / "look.json"
+    assert look.main(["--preset", "tiny", "--scenarios", "highway", "--drives", "1", "--steps", "5",
+                      "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    tiny = res["presets"]["tiny"]
+    assert tiny["scenarios"]["highway"]["frames"] == 5 and tiny["bev_reach_ahead_m"] > 0

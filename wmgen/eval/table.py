@@ -120,7 +120,7 @@ def paired_difference(base: dict, other: dict, key: str, n_boot: int = 10_000, s
     rng = np.random.default_rng(seed)
     boot = diff[rng.integers(0, len(diff), size=(n_boot, len(diff)))].mean(1)
     lo, hi = np.percentile(boot, [2.5, 97.5])
-    return {"mean": float(diff.mean()), "lo": float(lo), "hi": float(hi), "n": int(len(diff)),
+    return {"mean": float(diff.mean()), "lo": float(lo), "hi": float(hi), "n": len(diff),
             "above": int((diff > 1e-9).sum()), "level": int((np.abs(diff) <= 1e-9).sum()),
             "below": int((diff < -1e-9).sum())}
 
@@ -129,8 +129,9 @@ def paired_table(results: list[dict], names: list[str] | None = None) -> str:
     """Each results file after the first against the first, drive by drive."""
     names = names or [label(r) for r in results]
     base, others = results[0], results[1:]
-    lines = [f"Paired by drive against {names[0]} (difference, 95 % bootstrap interval; "
-             "drives better / level / worse):", "",
+    title = (f"Paired by drive against {names[0]} (difference, 95 % bootstrap interval; "
+             "drives better / level / worse):")
+    lines = [title, "",
              "| Metric | " + " | ".join(names[1:]) + " |", "|---|" + "---|" * len(others)]
     for title, key, scale, fmt, higher in PAIRED_ROWS:
         cells = []

@@ -1,0 +1,129 @@
+"""How far ahead is the car the expert brakes for, and can a policy's sensors see it?
+
+The privileged expert's IDM reads the simulator state: it starts slowing for a leader at
+about ``DISTANCE_WANTED + speed × TIME_WANTED`` (10 m + 1.5 s × 25 m/s ≈ 48 m on the highway).
+A learned policy sees that leader only through the camera and learns to brake only where its
+training signal (the BEV decoder's loss) can teach it where the cars are. This script drives the
+expert and, on every frame where it brakes, measures the gap to the nearest vehicle ahead in
+its corridor (``DrivingWorld.lead_gap_and_ttc``), then asks:
+
+* the share of braking frames with the leader beyond the BEV's reach ahead
+  (``bev.ego_row × bev.size × bev.resolution``; 24 m for the ``small`` preset), where no BEV
+  cell shows it;
+* how many camera pixels a 1.8 m-wide car spans at the median gap (pinhole, the preset's
+  front camera): the size the encoder has to pick it out at.
+
+    python benchmarks/expert_lookahead.py --preset small,paper --drives 4 --steps 300
+
+Writes ``benchmarks/results/expert_lookahead.json`` (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from wmgen.fileio import atomic_write_json
+from wmgen.sim.config import SENSOR_PRESETS
+from wmgen.sim.world import ACCELERATION_RANGE
+
+BRAKE_MS2 = -0.5  # a frame the expert brakes on: commanded acceleration below this [m/s²]
+CAR_WIDTH_M = 1.8
+
+
+def drive(scenario: str, seed: int, steps: int) -> dict[str, np.ndarray]:
+    from wmgen.sim.expert import PrivilegedExpert
+    from wmgen.sim.world import DrivingWorld
+
+    world = DrivingWorld(scenario, seed)
+    world.reset()
+    expert = PrivilegedExpert(world)
+    expert.reset()
+    accel, gap, speed = [], [], []
+    for _ in range(steps):
+        action = expert.act()
+        g, _ = world.lead_gap_and_ttc(corridor_m=2.0, range_m=150.0)
+        accel.append(float(action[1]) * ACCELERATION_RANGE)
+        gap.append(g)
+        r = world.step(action)
+        speed.append(r.speed)
+        if r.crashed:
+            break
+    world.close()
+    return {"accel": np.asarray(accel), "gap": np.asarray(gap), "speed": np.asarray(speed)}
+
+
+def pixels_across(distance_m: float, width_px: int, fov_deg: float, object_m: float = CAR_WIDTH_M) -> float:
+    """Horizontal pixels a centred object of width ``object_m`` spans at ``distance_m`` (pinhole)."""
+    focal = 0.5 * width_px / math.tan(math.radians(fov_deg) / 2)
+    return focal * object_m / distance_m
+
+
+def summarise(drives: list[dict], reach_m: float, width_px: int, fov_deg: float) -> dict:
+    accel = np.concatenate([d["accel"] for d in drives])
+    gap = np.concatenate([d["gap"] for d in drives])
+    brake = accel < BRAKE_MS2
+    g = gap[brake]
+    with_leader = g[np.isfinite(g)]
+    median = float(np.median(with_leader)) if len(with_leader) else None
+    return {
+        "frames": len(accel),
+        "braking_frames": int(brake.sum()),
+        "braking_share": float(brake.mean()) if len(accel) else 0.0,
+        # shares of the braking frames: no vehicle in the corridor within 150 m (yielding, the
+        # route's end), a leader beyond the BEV's reach, a leader the BEV shows
+        "braking_no_leader": float((~np.isfinite(g)).mean()) if len(g) else None,
+        "braking_leader_beyond_bev_reach": float((np.isfinite(g) & (g > reach_m)).mean()) if len(g) else None,
+        "braking_leader_within_bev_reach": float((g <= reach_m).mean()) if len(g) else None,
+        "braking_leader_gap_median_m": median,
+        "braking_leader_gap_quartiles_m": ([float(q) for q in np.percentile(with_leader, [25, 75])]
+                                           if len(with_leader) else None),
+        "car_pixels_across_at_median_gap": pixels_across(median, width_px, fov_deg) if median else None,
+        "frames_leader_within_bev_reach": float((gap <= reach_m).mean()) if len(gap) else 0.0,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="small,paper",
+                   help="comma-separated sensor presets whose BEV reach and camera are measured on the same drives")
+    p.add_argument("--scenarios", default="highway,merge,roundabout,racetrack")
+    p.add_argument("--drives", type=int, default=4, help="drives per scenario (seeds 1000, 1001, ...)")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--out", default="benchmarks/results/expert_lookahead.json")
+    args = p.parse_args(argv)
+    presets = args.preset.split(",")
+    for name in presets:
+        if name not in SENSOR_PRESETS:
+            p.error(f"--preset {name!r} unknown; choose from {sorted(SENSOR_PRESETS)}")
+    result: dict = {"brake_threshold_ms2": BRAKE_MS2, "drives_per_scenario": args.drives, "steps": args.steps,
+                    "presets": {}}
+    drives = {sc: [drive(sc, 1000 + i, args.steps) for i in range(args.drives)] for sc in args.scenarios.split(",")}
+    for name in presets:
+        sensors = SENSOR_PRESETS[name]
+        reach = sensors.bev.ego_row * sensors.bev.size * sensors.bev.resolution
+        cam = sensors.cameras[0]
+        entry = {"bev_reach_ahead_m": reach, "camera": {"width": cam.width, "fov_deg": cam.fov_deg}, "scenarios": {}}
+        print(f"{name}: BEV reaches {reach:.1f} m ahead; front camera {cam.width} px across {cam.fov_deg:.0f}°")
+        for sc, ds in drives.items():
+            s = summarise(ds, reach, cam.width, cam.fov_deg)
+            entry["scenarios"][sc] = s
+            med = s["braking_leader_gap_median_m"]
+            print(f"  {sc:11s} brakes on {100 * s['braking_share']:4.1f}% of {s['frames']} frames; "
+                  + (f"of those, leader within {reach:.0f} m {100 * s['braking_leader_within_bev_reach']:.0f}%, "
+                     f"beyond {100 * s['braking_leader_beyond_bev_reach']:.0f}%, none {100 * s['braking_no_leader']:.0f}%; "
+                     f"median leader gap {med:.0f} m = {s['car_pixels_across_at_median_gap']:.1f} px across"
+                     if med else "no leader ahead when braking"))
+        result["presets"][name] = entry
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out, result)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,172 @@
+"""What does a checkpoint's latent state know about the scene? Linear probes on held-out drives.
+
+The policy can only brake for the car ahead if its inputs (s_t, H_{t-1}) carry where that car
+is. This script fits ridge-regression probes from the posterior means to scene quantities read
+off the ground-truth BEV of each frame, on windows of one dataset (the training drives), and
+scores them (R²) on another (held-out drives):
+
+* ``lead_gap_m`` — distance from the ego's front to the nearest vehicle cell in the ego's lane
+  corridor (±1.5 m), capped at the BEV's reach ahead (no vehicle = the cap);
+* ``lead_within_15m`` — 1 if that gap is under 15 m (a car close enough to matter at speed);
+* ``vehicles_4x4`` — share of vehicle cells in each cell of a 4×4 grid over the BEV (mean R²
+  over the grid cells that hold a vehicle in at least 1 % of the test frames);
+* ``road_4x4`` — share of drivable cells (road or lane marking) in the same grid (mean R²);
+* ``speed`` — the ego speed (an input of the encoder: a sanity check).
+
+Feature sets: ``s`` (posterior mean s_t), ``s+H`` (with H_{t-1}, what the policy reads), and
+``pixels`` (the camera frame averaged down to 16×16×3, no model: how linearly the raw frame
+gives the answer). The ridge strength is chosen per probe on a split of the training windows.
+
+    python benchmarks/probe_latent.py --train data/small256 --test data/heldout-small \\
+        checkpoints/small-bc checkpoints/small-wm
+
+Writes ``benchmarks/results/latent_probes.json`` (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from wmgen.training.checkpoint import load_model
+
+from wmgen.data.dataset import EpisodeWindowDataset
+from wmgen.fileio import atomic_write_json
+from wmgen.sim.config import BEV_CLASSES
+
+VEHICLE, EGO = BEV_CLASSES.index("vehicle"), BEV_CLASSES.index("ego")
+DRIVABLE = (BEV_CLASSES.index("road"), BEV_CLASSES.index("lane_marking"))
+LEAD_CLOSE_M = 15.0
+GRID = 4
+LAMBDAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
+
+
+def scene_targets(bev: np.ndarray, speed: np.ndarray, resolution: float, ego_row: float,
+                  corridor_m: float = 1.5) -> dict[str, np.ndarray]:
+    """Probe targets of N BEV frames (N, H, W) of class ids, ego heading up."""
+    n, h, w = bev.shape
+    row0 = round(ego_row * h)
+    half = max(1, round(corridor_m / resolution))
+    c = w // 2
+    corridor = bev[:, :row0, c - half:c + half]  # rows above the ego centre: ahead
+    ego_front = np.array([np.nonzero((b[:, c - half:c + half] == EGO).any(1))[0].min(initial=row0) for b in bev])
+    reach = ego_front * resolution
+    gap = reach.astype(np.float64).copy()
+    for i in range(n):
+        rows = np.nonzero((corridor[i, :ego_front[i]] == VEHICLE).any(1))[0]
+        if len(rows):
+            gap[i] = (ego_front[i] - 1 - rows.max()) * resolution
+    cells = bev.reshape(n, GRID, h // GRID, GRID, w // GRID)
+    vehicles = (cells == VEHICLE).mean((2, 4)).reshape(n, -1)
+    road = np.isin(cells, DRIVABLE).mean((2, 4)).reshape(n, -1)
+    return {"lead_gap_m": gap[:, None], "lead_within_15m": (gap < LEAD_CLOSE_M).astype(np.float64)[:, None],
+            "vehicles_4x4": vehicles, "road_4x4": road, "speed": speed.reshape(n, 1).astype(np.float64)}
+
+
+def collect(model, dataset: EpisodeWindowDataset, windows: int, batch_size: int) -> dict[str, np.ndarray]:
+    """Posterior means, histories, small camera frames, BEVs and speeds of the first ``windows`` windows."""
+    idx = np.linspace(0, len(dataset) - 1, min(windows, len(dataset))).round().astype(int)
+    out: dict[str, list] = {"s": [], "h": [], "pixels": [], "bev": [], "speed": []}
+    for k in range(0, len(idx), batch_size):
+        items = [dataset[int(i)] for i in idx[k:k + batch_size]]
+        b = {key: torch.stack([it[key] for it in items]) for key in items[0]}
+        with torch.no_grad():
+            r = model.observe(model.encode(b), b["action"], sample=False)
+        out["s"].append(r.states.flatten(0, 1).numpy())
+        out["h"].append(r.histories.flatten(0, 1).numpy())
+        rgb = b["rgb"][:, :, 0].flatten(0, 1)  # first camera (B*T, 3, H, W)
+        out["pixels"].append(torch.nn.functional.adaptive_avg_pool2d(rgb, 16).flatten(1).numpy())
+        out["bev"].append(b["bev"].flatten(0, 1).numpy())
+        out["speed"].append(b["speed"].flatten().numpy())
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
+    xa = np.concatenate([x, np.ones((len(x), 1))], 1)
+    reg = lam * np.eye(xa.shape[1])
+    reg[-1, -1] = 0.0  # no penalty on the bias
+    return np.linalg.solve(xa.T @ xa + reg, xa.T @ y)
+
+
+def _predict(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    return np.concatenate([x, np.ones((len(x), 1))], 1) @ w
+
+
+def r2(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """R² per target column; NaN where the target does not vary."""
+    ss_tot = ((y - y.mean(0)) ** 2).sum(0)
+    ss_res = ((y - pred) ** 2).sum(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ss_tot > 1e-12, 1.0 - ss_res / ss_tot, np.nan)
+
+
+def probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> dict:
+    """Ridge probe: strength chosen on the last fifth of the training rows, refit on all of them."""
+    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    xt, xs = (x_train - mu) / sd, (x_test - mu) / sd
+    cut = int(0.8 * len(xt))
+    def val(lam: float) -> float:
+        s = r2(y_train[cut:], _predict(xt[cut:], _ridge(xt[:cut], y_train[:cut], lam)))
+        return float(np.nanmean(s)) if np.isfinite(s).any() else -np.inf
+
+    best = max(LAMBDAS, key=val)
+    scores = r2(y_test, _predict(xs, _ridge(xt, y_train, best)))
+    return {"r2": scores, "lambda": best}
+
+
+def run(checkpoint: str, train: EpisodeWindowDataset, test: EpisodeWindowDataset, windows: int,
+        batch_size: int, include_pixels: bool) -> dict:
+    model, meta = load_model(checkpoint)
+    model.eval()
+    sensors = meta["sensors"]["bev"]
+    a, b = collect(model, train, windows, batch_size), collect(model, test, windows, batch_size)
+    ya = scene_targets(a["bev"], a["speed"], sensors["resolution"], sensors["ego_row"])
+    yb = scene_targets(b["bev"], b["speed"], sensors["resolution"], sensors["ego_row"])
+    present = (yb["vehicles_4x4"] > 0).mean(0) >= 0.01
+    features = {"s": (a["s"], b["s"]), "s+H": (np.concatenate([a["s"], a["h"]], 1), np.concatenate([b["s"], b["h"]], 1))}
+    if include_pixels:
+        features["pixels"] = (a["pixels"], b["pixels"])
+    result = {"checkpoint": checkpoint, "mode": meta["config"]["mode"], "train_frames": len(a["s"]),
+              "test_frames": len(b["s"]), "lead_within_15m_share": float(yb["lead_within_15m"].mean()),
+              "probes": {}}
+    for fname, (fa, fb) in features.items():
+        row = {}
+        for tname in ya:
+            p = probe(fa, ya[tname], fb, yb[tname])
+            scores = p["r2"][present] if tname == "vehicles_4x4" else p["r2"]
+            row[tname] = float(np.nanmean(scores)) if np.isfinite(scores).any() else None
+        result["probes"][fname] = row
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoints", nargs="+", help="run or step folders written by `wmgen train`")
+    p.add_argument("--train", required=True, help="dataset the probes are fitted on (e.g. the training drives)")
+    p.add_argument("--test", required=True, help="dataset the probes are scored on (held-out drives)")
+    p.add_argument("--windows", type=int, default=96, help="12-frame windows taken from each dataset")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--out", default="benchmarks/results/latent_probes.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    train = EpisodeWindowDataset(args.train, window=12)
+    test = EpisodeWindowDataset(args.test, window=12)
+    results = [run(c, train, test, args.windows, args.batch_size, include_pixels=(i == 0))
+               for i, c in enumerate(args.checkpoints)]
+    names = list(results[0]["probes"]["s"])
+    print("held-out R² of linear probes (" + ", ".join(names) + ")")
+    for r in results:
+        for fname, row in r["probes"].items():
+            cells = "  ".join(f"{row[t]:6.3f}" if row[t] is not None else "     –" for t in names)
+            print(f"  {Path(r['checkpoint']).name:28s} {fname:7s} {cells}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out, {"train": args.train, "test": args.test, "results": results})
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
