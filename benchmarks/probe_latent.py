@@ -142,6 +142,12 @@ def run(checkpoint: str, train: EpisodeWindowDataset, test: EpisodeWindowDataset
     return result
 
 
+def _name(checkpoint: str) -> str:
+    """``run/step_002000`` -> ``run/step_002000``'s run name and step; a plain folder -> its name."""
+    path = Path(checkpoint)
+    return f"{path.parent.name}/{path.name}" if path.name.startswith("step_") else path.name
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoints", nargs="+", help="run or step folders written by `wmgen train`")
@@ -161,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in results:
         for fname, row in r["probes"].items():
             cells = "  ".join(f"{row[t]:6.3f}" if row[t] is not None else "     –" for t in names)
-            print(f"  {Path(r['checkpoint']).name:28s} {fname:7s} {cells}")
+            print(f"  {_name(r['checkpoint']):40s} {fname:7s} {cells}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, {"train": args.train, "test": args.test, "results": results})
     print(f"wrote {args.out}")

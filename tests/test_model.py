@@ -236,6 +236,7 @@ def test_small_preset_is_the_shipped_models_config(mode):
     saved = json.loads(path.read_text())
     shipped = WorldModelConfig.from_dict(saved["model"])
     preset = replace(model_preset("small", SensorConfig.from_dict(saved["sensors"])), mode=mode)
-    if mode == "bc":  # bc has no KL: its weight is irrelevant (the bc checkpoint predates the 0.01)
-        preset = replace(preset, loss=replace(preset.loss, kl_weight=shipped.loss.kl_weight))
+    if mode == "bc":  # bc has no KL: its settings are irrelevant (the bc checkpoint predates them)
+        kl = {f: getattr(shipped.loss, f) for f in ("kl_weight", "kl_rep", "history_kl_grad")}
+        preset = replace(preset, loss=replace(preset.loss, **kl))
     assert preset == shipped

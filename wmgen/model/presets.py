@@ -38,11 +38,14 @@ MODEL_PRESETS: dict[str, WorldModelConfig] = {
         ),
         rssm=RSSMConfig(state_dim=64, history_dim=128, hidden_dim=128, action_embed_dim=16),
         # The shipped small checkpoints' settings (checkpoints/README.md, docs/results.md): the
-        # policy reads [s_t, H_t-1]; the action L1 weighted 10 (at 1 it was ~3 % of the loss); the
-        # KL weighted 0.01 (at 1 the posterior collapsed and the wm policy's acceleration was a
-        # constant: driving score 43.8 against 65.9 at 0.01).
+        # policy reads [s_t, H_t-1]; the action L1 weighted 10 (at 1 it was ~3 % of the loss). The
+        # KL: at weight 1 the posterior collapsed and the wm policy's acceleration was a constant
+        # (driving score 43.8); at 0.01, 65.9. Weighted 0.1 with the posterior side at 0.001 (so
+        # 1e-4 overall, as at 0.01) and none of the dynamics KL's gradient into H_t-1, the GRU or
+        # the encoder (history_kl_grad 0), it drives level with BC on two training seeds (71.4 and
+        # 69.7; BC 71.4): the KL trains the prior and the policy, not the representation.
         policy=PolicyConfig(hidden_dim=128, use_history=True),
-        loss=LossConfig(decode_frames=4, action_weight=10.0, kl_weight=0.01),
+        loss=LossConfig(decode_frames=4, action_weight=10.0, kl_weight=0.1, kl_rep=0.001, history_kl_grad=0.0),
         decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16},
         image_size=64, bev_size=64,
     ),
