@@ -8,6 +8,9 @@ far beyond any run's length), with the posterior means (``observe(sample=False)`
   between random frames of the batch, the other input kept — a policy that ignores its
   latent barely moves;
 * the posterior's mean std, the spread of its means across frames, and the prior's std;
+* (wm) how far the prior's mean moves when its action input a_{t-1} (the expert's, here) or its
+  history H_{t-1} is swapped between random frames — a prior that ignores the action cannot
+  imagine a push, and its KL cannot teach the policy anything through a_{t-1};
 * with ``--grad-sources``: for each term of the training loss (a training-mode forward, as
   ``wmgen train`` does it), the norm of its gradient in each module — which term shapes which
   part of the network.
@@ -38,6 +41,7 @@ def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch
     sampler = StepSampler(len(dataset), batch_size, 10**9, 0, 0, 0, 1)
     swap = torch.Generator().manual_seed(0)
     l1, swap_s, swap_h, post_std, spread, prior_std = [], [], [], [], [], []
+    prior_swap_a, prior_swap_h = [], []
     for k in range(batches):
         idx = sampler.indices(10**6 + k)
         items = [dataset[i] for i in idx]
@@ -54,6 +58,11 @@ def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch
             spread.append(r.posterior.mean.std((0, 1)).mean())
             if r.prior is not None:
                 prior_std.append(r.prior.std.mean())
+                # the action the prior at t saw: a_{t-1} (zero before the first frame)
+                a_prev = torch.cat([torch.zeros_like(b["action"][:, :1]), b["action"][:, :-1]], 1).flatten(0, 1)
+                base = model.rssm.prior(h, a_prev).mean
+                prior_swap_a.append((model.rssm.prior(h, a_prev[perm]).mean - base).abs().mean())
+                prior_swap_h.append((model.rssm.prior(h[perm], a_prev).mean - base).abs().mean())
 
     def pair(xs):
         m = torch.stack(xs).mean(0).tolist()
@@ -69,6 +78,8 @@ def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch
         "posterior_std": float(torch.stack(post_std).mean()),
         "posterior_mean_spread": float(torch.stack(spread).mean()),
         "prior_std": float(torch.stack(prior_std).mean()) if prior_std else None,
+        "prior_change_when_action_swapped": float(torch.stack(prior_swap_a).mean()) if prior_swap_a else None,
+        "prior_change_when_h_swapped": float(torch.stack(prior_swap_h).mean()) if prior_swap_h else None,
     }
 
 
@@ -130,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
             f"swap H -> {r['action_change_when_h_swapped']['steering']:.4f}/"
             f"{r['action_change_when_h_swapped']['acceleration']:.4f}; posterior std {r['posterior_std']:.3f}, "
             f"spread of means {r['posterior_mean_spread']:.3f}"
+            + (f"; prior mean moves {r['prior_change_when_action_swapped']:.4f} when a_t-1 is swapped, "
+               f"{r['prior_change_when_h_swapped']:.4f} when H_t-1 is" if r["prior_std"] is not None else "")
         )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, {"data": args.data, "results": results})

@@ -29,6 +29,7 @@ def test_diagnose_policy_with_gradient_sources(tiny_checkpoint, tiny_dataset, tm
     (r,) = json.loads(out.read_text())["results"]
     assert r["mode"] == "wm" and r["windows"] == 4
     assert all(math.isfinite(v) for v in r["action_l1"].values())
+    assert r["prior_change_when_action_swapped"] > 0 and r["prior_change_when_h_swapped"] > 0
     grads = r["gradient_norms"]
     assert {"rgb", "bev", "action", "kl"} <= set(grads)
     assert grads["action"]["policy"] > 0 and grads["action"]["decoder"] == 0.0  # the action term skips the decoder
