@@ -67,7 +67,8 @@ def scene_targets(bev: np.ndarray, speed: np.ndarray, resolution: float, ego_row
 
 
 def collect(model, dataset: EpisodeWindowDataset, windows: int, batch_size: int) -> dict[str, np.ndarray]:
-    """Posterior means, histories, small camera frames, BEVs and speeds of the first ``windows`` windows."""
+    """Posterior means, histories, small camera frames, BEVs and speeds of ``windows`` windows spread
+    evenly over the dataset."""
     idx = np.linspace(0, len(dataset) - 1, min(windows, len(dataset))).round().astype(int)
     out: dict[str, list] = {"s": [], "h": [], "pixels": [], "bev": [], "speed": []}
     for k in range(0, len(idx), batch_size):
