@@ -150,3 +150,33 @@ def test_compare_paired_cli(tmp_path, capsys):
     assert "Paired by drive against A" in out and "+25.0 [+0.0, +50.0]; 1/1/0 of 2" in out
     assert main(["compare", str(a), "--paired"]) == 2
     assert "at least two results files" in capsys.readouterr().err
+
+
+def test_pool_training_seeds_averages_each_drive(tmp_path, capsys):
+    from wmgen.cli import main
+    from wmgen.eval.table import pool_training_seeds
+
+    def full(scores, recovered):
+        r = _results(scores, pushes=[[{"recovered": x, "time_to_recover_s": 1.0, "peak_deviation_m": 2.0}]
+                                     for x in recovered])
+        for d in r["drives"]:
+            d.update(group=0, infraction_penalty=1.0, completed_without_crash=False, mean_speed=10.0, jerk=0.1,
+                     min_ttc_s=None, reward=1.0, latency_ms=5.0)
+        return r
+
+    a, b = full([0.2, 1.0], [True, False]), full([0.6, 1.0], [False, False])
+    b["drives"] = b["drives"][::-1]
+    pooled = pool_training_seeds([a, b])
+    first = next(d for d in pooled["drives"] if d["seed"] == 0)
+    assert first["driving_score"] == pytest.approx(0.4) and first["crashed"] == 1.0  # both crashed (score < 1)
+    assert len(first["pushes"]) == 2
+    assert pooled["summary"]["driving_score"]["mean"] == pytest.approx(0.7)
+    assert pooled["summary"]["recovery_rate"]["mean"] == pytest.approx(0.25)
+    assert pooled["per_scenario"]["highway"]["driving_score"]["mean"] == pytest.approx(0.7)
+    with pytest.raises(ValueError, match=r"b.json: cannot pool with a.json: config field 'steps'"):
+        pool_training_seeds([a, {**b, "config": {**b["config"], "steps": 99}}], ["a.json", "b.json"])
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(a))
+    pb.write_text(json.dumps(b))
+    assert main(["compare", f"{pa}+{pb}", str(pa), "--paired", "--names", "pooled,A"]) == 0
+    assert "| Driving score | -10.0 [" in capsys.readouterr().out  # A (0.2, 1.0) minus pooled (0.4, 1.0)

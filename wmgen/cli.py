@@ -146,9 +146,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from wmgen.eval.table import comparison_table, load_results, paired_table
+    from wmgen.eval.table import comparison_table, load_results, paired_table, pool_training_seeds
 
-    results = [load_results(p) for p in args.results]
+    results = []
+    for arg in args.results:  # "a.json+b.json": one model trained with several seeds, pooled
+        paths = arg.split("+")
+        group = [load_results(p) for p in paths]
+        try:
+            results.append(group[0] if len(group) == 1 else pool_training_seeds(group, paths))
+        except ValueError as e:
+            raise UserError(str(e)) from None
     names = args.names.split(",") if args.names else None
     if names and len(names) != len(results):
         raise UserError(f"--names has {len(names)} entries for {len(results)} results files")
@@ -375,7 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add("compare", cmd_compare, "Print results files side by side (a table like the paper's Table II).")
-    p.add_argument("results", nargs="+", help="results.json files written by `wmgen eval`")
+    p.add_argument("results", nargs="+",
+                   help="results.json files written by `wmgen eval`; join files with + (a.json+b.json) to pool "
+                        "evals of one model trained with several seeds: each drive averaged over them")
     p.add_argument("--names", default=None, help="comma-separated column names (default: from the agents)")
     p.add_argument("--paired", action="store_true",
                    help="also compare every file with the first drive by drive: mean difference, 95%% bootstrap "

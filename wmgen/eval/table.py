@@ -47,6 +47,48 @@ def load_results(path: str | Path) -> dict:
     return data
 
 
+# per-drive numbers that average over training seeds (the rest are the plan's or the first file's)
+_SEED_MEAN = ("route_completion", "infraction_penalty", "driving_score", "crashed", "off_road",
+              "completed_without_crash", "mean_speed", "jerk", "min_ttc_s", "reward", "latency_ms")
+
+
+def pool_training_seeds(results: list[dict], paths: list[str] | None = None) -> dict:
+    """One results dict from several evals of the same plan by models of different training seeds.
+
+    Each drive's numbers are the mean over the files (a crash rate becomes the share of seeds
+    that crashed there); its pushes are all the files' pushes, so recovery pools them. The
+    summary is recomputed over the pooled drives. Raises ValueError, naming the file and the
+    field, unless every file drove the same plan."""
+    from wmgen.eval.runner import summarise
+
+    base = results[0]
+    names = paths or [f"results #{i + 1}" for i in range(len(results))]
+    for r, name in zip(results[1:], names[1:], strict=True):
+        for f in PAIRING_FIELDS:
+            if r["config"].get(f) != base["config"].get(f):
+                raise ValueError(f"{name}: cannot pool with {names[0]}: config field {f!r} differs "
+                                 f"({r['config'].get(f)!r} vs {base['config'].get(f)!r})")
+    keyed = [{_drive_key(d): d for d in r["drives"]} for r in results]
+    drives = []
+    for key, d0 in keyed[0].items():
+        ds = [k.get(key) for k in keyed]
+        if any(d is None for d in ds):
+            missing = names[[d is None for d in ds].index(True)]
+            raise ValueError(f"{missing}: has no drive {key} that {names[0]} has; pool evals of the same plan")
+        pooled = dict(d0)
+        for k in _SEED_MEAN:
+            vals = [float(d[k]) for d in ds if d.get(k) is not None]
+            pooled[k] = float(np.mean(vals)) if vals else None
+        pooled["pushes"] = [p for d in ds for p in d["pushes"]]
+        drives.append(pooled)
+    agent = dict(base["agent"], pooled_from=names)
+    groups = base["config"]["seeds"]
+    per_scenario = {sc: summarise([d for d in drives if d["scenario"] == sc], groups)
+                    for sc in base["config"]["scenarios"]}
+    return {**base, "agent": agent, "drives": drives, "summary": summarise(drives, groups),
+            "per_scenario": per_scenario}
+
+
 def label(result: dict) -> str:
     kind = result["agent"]["kind"]
     return {"expert": "Expert", "bc": "Behaviour cloning", "wm": "World model"}.get(kind, kind)
