@@ -42,8 +42,8 @@ MODEL_PRESETS: dict[str, WorldModelConfig] = {
         # KL: at weight 1 the posterior collapsed and the wm policy's acceleration was a constant
         # (driving score 43.8); at 0.01, 65.9. Weighted 0.1 with the posterior side at 0.001 (so
         # 1e-4 overall, as at 0.01) and none of the dynamics KL's gradient into H_t-1, the GRU or
-        # the encoder (history_kl_grad 0), it drives level with BC on two training seeds (71.4 and
-        # 69.7; BC 71.4): the KL trains the prior and the policy, not the representation.
+        # the encoder (history_kl_grad 0), it drives level with BC over three training seeds (71.4,
+        # 69.7, 69.6; BC 71.4, 71.5): the KL trains the prior and the policy, not the representation.
         policy=PolicyConfig(hidden_dim=128, use_history=True),
         loss=LossConfig(decode_frames=4, action_weight=10.0, kl_weight=0.1, kl_rep=0.001, history_kl_grad=0.0),
         decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16},
