@@ -239,6 +239,11 @@ def summarise(drives: list[dict], groups: int) -> dict:
     return out
 
 
+def summarise_per_scenario(drives: list[dict], scenarios, groups: int) -> dict:
+    """``summarise`` of each scenario's drives."""
+    return {sc: summarise([d for d in drives if d["scenario"] == sc], groups) for sc in scenarios}
+
+
 def run_eval(cfg: EvalConfig) -> dict:
     from wmgen.sim.disturbance import parse_disturbances
     from wmgen.sim.scenarios import get_scenario
@@ -284,8 +289,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         "agent": agent_info,
         "wall_s": time.perf_counter() - t0,
         "summary": summarise(drives, cfg.seeds),
-        "per_scenario": {sc: summarise([d for d in drives if d["scenario"] == sc], cfg.seeds)
-                         for sc in cfg.scenarios},
+        "per_scenario": summarise_per_scenario(drives, cfg.scenarios, cfg.seeds),
         "drives": drives,
     }
     out = Path(cfg.out)

@@ -47,9 +47,12 @@ def load_results(path: str | Path) -> dict:
     return data
 
 
-# per-drive numbers that average over training seeds (the rest are the plan's or the first file's)
-_SEED_MEAN = ("route_completion", "infraction_penalty", "driving_score", "crashed", "off_road",
-              "completed_without_crash", "mean_speed", "jerk", "min_ttc_s", "reward", "latency_ms")
+def _plan_difference(a: dict, b: dict) -> str | None:
+    """The first config field that makes two evals' drive plans differ, as ``'f' (x vs y)``; None if equal."""
+    for f in PAIRING_FIELDS:
+        if a["config"].get(f) != b["config"].get(f):
+            return f"{f!r} ({a['config'].get(f)!r} vs {b['config'].get(f)!r})"
+    return None
 
 
 def pool_training_seeds(results: list[dict], paths: list[str] | None = None) -> dict:
@@ -59,15 +62,13 @@ def pool_training_seeds(results: list[dict], paths: list[str] | None = None) -> 
     that crashed there); its pushes are all the files' pushes, so recovery pools them. The
     summary is recomputed over the pooled drives. Raises ValueError, naming the file and the
     field, unless every file drove the same plan."""
-    from wmgen.eval.runner import summarise
+    from wmgen.eval.runner import SUMMARY_METRICS, summarise, summarise_per_scenario
 
     base = results[0]
     names = paths or [f"results #{i + 1}" for i in range(len(results))]
     for r, name in zip(results[1:], names[1:], strict=True):
-        for f in PAIRING_FIELDS:
-            if r["config"].get(f) != base["config"].get(f):
-                raise ValueError(f"{name}: cannot pool with {names[0]}: config field {f!r} differs "
-                                 f"({r['config'].get(f)!r} vs {base['config'].get(f)!r})")
+        if (diff := _plan_difference(r, base)) is not None:
+            raise ValueError(f"{name}: cannot pool with {names[0]}: config field {diff} differs")
     keyed = [{_drive_key(d): d for d in r["drives"]} for r in results]
     drives = []
     for key, d0 in keyed[0].items():
@@ -76,17 +77,15 @@ def pool_training_seeds(results: list[dict], paths: list[str] | None = None) -> 
             missing = names[[d is None for d in ds].index(True)]
             raise ValueError(f"{missing}: has no drive {key} that {names[0]} has; pool evals of the same plan")
         pooled = dict(d0)
-        for k in _SEED_MEAN:
+        for k in SUMMARY_METRICS:  # every per-drive number the summary reads
             vals = [float(d[k]) for d in ds if d.get(k) is not None]
             pooled[k] = float(np.mean(vals)) if vals else None
         pooled["pushes"] = [p for d in ds for p in d["pushes"]]
         drives.append(pooled)
-    agent = dict(base["agent"], pooled_from=names)
     groups = base["config"]["seeds"]
-    per_scenario = {sc: summarise([d for d in drives if d["scenario"] == sc], groups)
-                    for sc in base["config"]["scenarios"]}
-    return {**base, "agent": agent, "drives": drives, "summary": summarise(drives, groups),
-            "per_scenario": per_scenario}
+    return {**base, "agent": dict(base["agent"], pooled_from=names), "drives": drives,
+            "summary": summarise(drives, groups),
+            "per_scenario": summarise_per_scenario(drives, base["config"]["scenarios"], groups)}
 
 
 def label(result: dict) -> str:
@@ -148,11 +147,9 @@ def paired_difference(base: dict, other: dict, key: str, n_boot: int = 10_000, s
     and how many pairs ``other`` is above / level with / below ``base`` on. Drives where
     either value is missing (no push reached, say) are left out.
     """
-    for f in PAIRING_FIELDS:
-        if base["config"].get(f) != other["config"].get(f):
-            raise ValueError(f"cannot pair drives: the results differ in config field {f!r} "
-                             f"({base['config'].get(f)!r} vs {other['config'].get(f)!r}); "
-                             "run both evals with the same --scenarios/--seeds/--episodes/--steps/--appearance/--disturb")
+    if (diff := _plan_difference(base, other)) is not None:
+        raise ValueError(f"cannot pair drives: the results differ in config field {diff}; run both evals "
+                         "with the same --scenarios/--seeds/--episodes/--steps/--appearance/--disturb")
     b = {_drive_key(d): _drive_value(d, key) for d in base["drives"]}
     pairs = [(b[k], v) for d in other["drives"] if (k := _drive_key(d)) in b
              and b[k] is not None and (v := _drive_value(d, key)) is not None]
@@ -175,7 +172,7 @@ def paired_table(results: list[dict], names: list[str] | None = None) -> str:
              "drives better / level / worse):")
     lines = [title, "",
              "| Metric | " + " | ".join(names[1:]) + " |", "|---|" + "---|" * len(others)]
-    for title, key, scale, fmt, higher in PAIRED_ROWS:
+    for row, key, scale, fmt, higher in PAIRED_ROWS:
         cells = []
         for r in others:
             p = paired_difference(base, r, key)
@@ -186,5 +183,5 @@ def paired_table(results: list[dict], names: list[str] | None = None) -> str:
             cells.append(f"{fmt.format(p['mean'] * scale)} [{fmt.format(p['lo'] * scale)}, "
                          f"{fmt.format(p['hi'] * scale)}]; {better}/{p['level']}/{worse} of {p['n']}")
         if any(c != "–" for c in cells):
-            lines.append(f"| {title} | " + " | ".join(cells) + " |")
+            lines.append(f"| {row} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
