@@ -11,9 +11,9 @@ its corridor (``DrivingWorld.lead_gap_and_ttc``), then asks:
   (``bev.ego_row × bev.size × bev.resolution``; 24 m for the ``small`` preset), where no BEV
   cell shows it;
 * how many camera pixels a 1.8 m-wide car spans at the median gap (pinhole, the preset's
-  front camera): the size the encoder has to pick it out at.
+  sharpest camera): the size the encoder has to pick it out at.
 
-    python benchmarks/expert_lookahead.py --preset small,paper --drives 4 --steps 300
+    python benchmarks/expert_lookahead.py --preset small,small-far,paper --drives 6 --steps 300
 
 Writes ``benchmarks/results/expert_lookahead.json`` (``--out``).
 """
@@ -89,7 +89,7 @@ def summarise(drives: list[dict], reach_m: float, width_px: int, fov_deg: float)
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="small,paper",
+    p.add_argument("--preset", default="small,small-far,paper",
                    help="comma-separated sensor presets whose BEV reach and camera are measured on the same drives")
     p.add_argument("--scenarios", default="highway,merge,roundabout,racetrack")
     p.add_argument("--drives", type=int, default=4, help="drives per scenario (seeds 1000, 1001, ...)")
@@ -106,9 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in presets:
         sensors = SENSOR_PRESETS[name]
         reach = sensors.bev.ego_row * sensors.bev.size * sensors.bev.resolution
-        cam = sensors.cameras[0]
-        entry = {"bev_reach_ahead_m": reach, "camera": {"width": cam.width, "fov_deg": cam.fov_deg}, "scenarios": {}}
-        print(f"{name}: BEV reaches {reach:.1f} m ahead; front camera {cam.width} px across {cam.fov_deg:.0f}°")
+        cam = max(sensors.cameras, key=lambda c: c.width / c.fov_deg)  # the sharpest camera
+        entry = {"bev_reach_ahead_m": reach, "camera": {"name": cam.name, "width": cam.width, "fov_deg": cam.fov_deg},
+                 "scenarios": {}}
+        print(f"{name}: BEV reaches {reach:.1f} m ahead; {cam.name} camera {cam.width} px across {cam.fov_deg:.0f}°")
         for sc, ds in drives.items():
             s = summarise(ds, reach, cam.width, cam.fov_deg)
             entry["scenarios"][sc] = s

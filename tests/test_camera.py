@@ -143,3 +143,19 @@ def test_heldout_appearances_differ_from_training():
             assert np.abs(imgs[h] - imgs[t]).mean() > 20.0, (h, t)
     with pytest.raises(ValueError, match="clear"):
         get_appearance("nope")
+
+
+def test_small_far_sees_the_car_the_expert_brakes_for():
+    # benchmarks/expert_lookahead.py: on the highway the car the expert brakes for is a median
+    # 57 m ahead. "small" draws it ~1 px wide and its BEV ends 24 m ahead; "small-far" must show it.
+    car = [(57.0, 0.0, 0.0, 5.0, 2.0)]
+    for name, far_sighted in (("small", False), ("small-far", True)):
+        suite = SensorSuite(SENSOR_PRESETS[name])
+        with_car = suite.render(scene(vehicles_ego=car, ids=[ids_with(0)]), FLAT, np.random.default_rng(0))
+        empty = suite.render(scene(), FLAT, np.random.default_rng(0))
+        changed = np.abs(with_car["rgb"].astype(int) - empty["rgb"].astype(int)).max(axis=-1) > 30  # (cams, H, W)
+        cols = changed.any(axis=1).sum(axis=-1).max()  # widest view of the car over the cameras
+        assert (cols >= 3) if far_sighted else (cols <= 1), (name, cols)
+        assert (with_car["bev"] == 3).any() == far_sighted, name
+    far = SENSOR_PRESETS["small-far"]
+    assert far.bev.ego_row * far.bev.extent_m >= 60.0 and len(far.cameras) == 2

@@ -15,6 +15,7 @@ from typing import Callable, Sequence
 
 from wmgen import __version__
 from wmgen.errors import WmgenError
+from wmgen.sim.config import SENSOR_PRESETS
 
 
 class UserError(WmgenError):
@@ -323,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("collect", cmd_collect, "Drive the privileged expert and record episode shards (HDF5) + manifest.")
     p.add_argument("--out", required=True, help="dataset directory to create (or finish with --resume)")
-    p.add_argument("--preset", default="small", choices=["tiny", "small", "paper"], help="sensor preset (default: small)")
+    p.add_argument("--preset", default="small", choices=sorted(SENSOR_PRESETS), help="sensor preset (default: small)")
     p.add_argument("--scenarios", type=_csv, default=["highway", "merge", "roundabout", "racetrack"],
                    help="comma-separated scenario names (see `wmgen scenarios`)")
     p.add_argument("--episodes", type=int, default=8, help="number of drives (default: 8)")

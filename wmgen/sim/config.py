@@ -144,6 +144,18 @@ SENSOR_PRESETS: dict[str, SensorConfig] = {
     "tiny": SensorConfig(cameras=(CameraConfig(width=32, height=32),), bev=BEVConfig(size=32, resolution=1.0)),
     # CPU training in under an hour
     "small": SensorConfig(cameras=(CameraConfig(width=64, height=64),), bev=BEVConfig(size=64, resolution=0.5)),
+    # ``small`` that sees the car the expert brakes for (docs/results.md, session 5). On the
+    # highway that car is a median 57 m ahead (quartiles 53-67 m; benchmarks/expert_lookahead.py):
+    # 1 px wide in the 90° camera and beyond the small BEV's 24 m. A second, 30° camera pitched
+    # to the horizon draws it 4 px wide, and a BEV at 1.25 m/px with the ego low in it reaches
+    # 70 m ahead (10 m behind, 40 m either side), so the decoder's loss covers it.
+    "small-far": SensorConfig(
+        cameras=(
+            CameraConfig(name="front", width=64, height=64),
+            CameraConfig(name="tele", width=64, height=64, fov_deg=30.0, rotation_deg=(0.0, 3.0, 0.0)),
+        ),
+        bev=BEVConfig(size=64, resolution=1.25, ego_row=0.875),
+    ),
     # the paper's scale: 192×192 BEV at 0.2 m/px; 224×224 camera for a patch-14 DINOv2
     "paper": SensorConfig(
         cameras=(CameraConfig(width=224, height=224),), bev=BEVConfig(size=192, resolution=0.2)
