@@ -49,6 +49,7 @@ def test_item_shapes_dtypes_and_ranges(dataset):
         "route": ((WINDOW, 1, 32, 32), torch.float32),
         "speed": ((WINDOW, 1), torch.float32),
         "action": ((WINDOW, 2), torch.float32),
+        "applied_action": ((WINDOW, 2), torch.float32),
         "ego_motion": ((WINDOW, 6), torch.float32),
         "intrinsics": ((1, 3, 3), torch.float32),
         "extrinsics": ((1, 4, 4), torch.float32),

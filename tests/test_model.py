@@ -141,6 +141,64 @@ def test_history_kl_grad_cuts_the_kl_gradient_into_the_representation_only():
         grads(history_kl_grad=-0.5)
 
 
+def test_frozen_prior_passes_gradient_to_its_inputs_only():
+    from wmgen.model.rssm import RSSM
+
+    torch.manual_seed(0)
+    rssm = RSSM(RSSMConfig(state_dim=4, history_dim=6, hidden_dim=8, action_embed_dim=3), obs_dim=5)
+    h, a = torch.randn(2, 6, requires_grad=True), torch.randn(2, 2, requires_grad=True)
+    p, pf = rssm.prior(h, a), rssm.prior(h, a, frozen=True)
+    assert torch.equal(p.mean, pf.mean) and torch.equal(p.std, pf.std)
+    (pf.mean.sum() + pf.std.sum()).backward()
+    assert all(q.grad is None for q in rssm.parameters())
+    assert h.grad.abs().sum() > 0 and a.grad.abs().sum() > 0
+
+
+def test_kl_applied_trains_the_prior_on_the_applied_actions_alone():
+    """With kl_applied the prior's weights learn from what happened (the applied a_t-1), not from
+    the policy's action: their gradient no longer depends on the policy; the policy still gets the KL's."""
+    from wmgen.model.world_model import LossConfig
+
+    def grads(policy_seed: int, **loss):
+        torch.manual_seed(0)
+        model = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(**loss)))
+        torch.manual_seed(policy_seed)
+        for q in model.policy.parameters():
+            torch.nn.init.normal_(q, std=0.3)
+        batch = fake_batch()
+        batch["applied_action"] = batch["action"].flip(1)  # a disturbance changed what was applied
+        _, terms = model.loss(batch, generator=torch.Generator().manual_seed(0))
+        model.zero_grad()
+        terms["kl"].backward()
+        prior = torch.cat([q.grad.flatten() for q in model.rssm.prior_head.parameters()])
+        pol = sum(q.grad.abs().sum().item() for q in model.policy.parameters() if q.grad is not None)
+        return prior, pol
+
+    # the paper's form: the prior is fed the policy's action, so another policy changes its gradient
+    a, _ = grads(1)
+    b, _ = grads(2)
+    assert not torch.allclose(a, b)
+    a, pol_a = grads(1, kl_applied=1.0)
+    b, _ = grads(2, kl_applied=1.0)
+    assert torch.allclose(a, b, atol=1e-7) and a.abs().sum() > 0 and pol_a > 0
+    with pytest.raises(ValueError, match="kl_applied"):
+        LossConfig(kl_applied=-1.0)
+
+
+def test_posterior_reads_the_applied_action():
+    from wmgen.model.world_model import LossConfig
+
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config(mode="bc", loss=LossConfig()))
+    batch = fake_batch()
+    _, clean = model.loss(batch)
+    batch["applied_action"] = batch["action"].clone()
+    assert torch.equal(model.loss(batch)[1]["action"], clean["action"])
+    batch["applied_action"][:, :, 0] = 1.0  # steering pushed on every frame
+    _, pushed = model.loss(batch)
+    assert not torch.equal(pushed["action"], clean["action"])  # the posterior, and so the policy, saw it
+
+
 def test_bc_mode_is_deterministic_and_has_no_kl():
     torch.manual_seed(0)
     model = WorldModel(tiny_config(mode="bc"))

@@ -251,7 +251,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
         )
         with torch.no_grad():
             z = model.observe(
-                model.encode(batch), batch["action"], sample=False
+                model.encode(batch), batch["applied_action"], sample=False
             ).latents  # (B, T, L)
         gen.manual_seed(pr.step_seed(cfg.seed, step))
         kw = {"generator": gen} if takes_generator else {}

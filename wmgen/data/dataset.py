@@ -17,6 +17,8 @@ bev             (T, Hb, Wb)                int64     class ids 0..4 = BEV_CLASSE
 route           (T, 1, Hb, Wb)             float32   {0, 1}, 1 on the ego's route
 speed           (T, 1)                     float32   m/s, >= 0
 action          (T, 2)                     float32   expert [steering, acceleration], [-1, 1]
+applied_action  (T, 2)                     float32   the action applied: the expert's, or a
+                                                     disturbance's steering where one overrode it
 ego_motion      (T, 6)                     float32   pose of frame t in frame t-1's ego frame:
                                                      dx, dy, dz [m], droll, dpitch, dyaw [rad];
                                                      zero at the drive's first frame
@@ -44,7 +46,7 @@ from torch.utils.data import Dataset
 from wmgen.data.format import DatasetError, drive_key, validate_shard
 from wmgen.data.manifest import Manifest
 
-_READ_FIELDS = ("rgb", "bev", "route", "speed", "action", "ego_motion")
+_READ_FIELDS = ("rgb", "bev", "route", "speed", "action", "applied_action", "ego_motion")
 
 
 class EpisodeWindowDataset(Dataset):
@@ -155,6 +157,7 @@ class EpisodeWindowDataset(Dataset):
             "route": torch.from_numpy(raw["route"][:, None].astype(np.float32)),  # (T, 1, Hb, Wb)
             "speed": torch.from_numpy(raw["speed"][:, None].astype(np.float32)),  # (T, 1)
             "action": torch.from_numpy(raw["action"].astype(np.float32)),  # (T, 2)
+            "applied_action": torch.from_numpy(raw["applied_action"].astype(np.float32)),  # (T, 2)
             "ego_motion": torch.from_numpy(raw["ego_motion"].astype(np.float32)),  # (T, 6)
             "intrinsics": intrinsics.clone(),
             "extrinsics": extrinsics.clone(),

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.func import functional_call
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,10 @@ def gaussian_kl(q: Gaussian, p: Gaussian) -> torch.Tensor:
     var_ratio = (q.std / p.std) ** 2
     mahalanobis = ((q.mean - p.mean) / p.std) ** 2
     return 0.5 * (var_ratio + mahalanobis - 1.0 - torch.log(var_ratio)).sum(-1)
+
+
+def _detached(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach() for k, v in module.named_parameters()}
 
 
 class DreamerGRU(nn.Module):
@@ -135,6 +140,10 @@ class RSSM(nn.Module):
         """q(ŝ_t | o_t, H_{t-1}, a*_{t-1})."""
         return self.posterior_head(torch.cat([obs, h, self.action_embed(expert_action)], dim=-1))
 
-    def prior(self, h: torch.Tensor, action: torch.Tensor) -> Gaussian:
-        """p(s_t | H_{t-1}, a_{t-1})."""
-        return self.prior_head(torch.cat([h, self.action_embed(action)], dim=-1))
+    def prior(self, h: torch.Tensor, action: torch.Tensor, frozen: bool = False) -> Gaussian:
+        """p(s_t | H_{t-1}, a_{t-1}). ``frozen``: the prior's weights (its head and the action
+        embedding) get no gradient from this call; h and the action still do."""
+        if not frozen:
+            return self.prior_head(torch.cat([h, self.action_embed(action)], dim=-1))
+        embed = functional_call(self.action_embed, _detached(self.action_embed), (action,))
+        return functional_call(self.prior_head, _detached(self.prior_head), (torch.cat([h, embed], dim=-1),))

@@ -68,6 +68,15 @@ class LossConfig:
     # the prior and, through a_{t-1}, the policy (and, through the policy's inputs, a little of
     # the representation: 0.8 % of it in the tiny test model).
     history_kl_grad: float = 1.0
+    # Weight (beside kl_dyn) of KL(sg(q_t) ‖ p(sg(H_t-1), a_t-1)) with a_t-1 the action *applied* in
+    # the data, not the policy's: it trains the prior as a dynamics model of what happened. In
+    # expert data the action is nearly a function of the history, and the prior learned to ignore it
+    # (docs/results.md, session 4: swapping a_t-1 moved its mean 3-6 % of what swapping H_t-1 did),
+    # which bounds how much the policy-side KL can teach. With data whose applied actions leave the
+    # expert's (``wmgen collect --disturb``) and kl_applied > 0, this term alone trains the prior's
+    # weights; the policy-side KL keeps training the policy through a_t-1 but no longer the prior,
+    # which would otherwise learn that the action does not matter. 0 = the paper.
+    kl_applied: float = 0.0
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
     # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
     decode_frames: int | None = None
@@ -75,6 +84,8 @@ class LossConfig:
     def __post_init__(self) -> None:
         if self.free_nats < 0 or self.free_nats_dyn < 0:
             raise ValueError(f"loss.free_nats/free_nats_dyn must be >= 0, got {self.free_nats}/{self.free_nats_dyn}")
+        if self.kl_applied < 0:
+            raise ValueError(f"loss.kl_applied must be >= 0, got {self.kl_applied}")
         for name in ("policy_kl_grad", "history_kl_grad"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"loss.{name} must be in [0, 1], got {getattr(self, name)}")
@@ -151,6 +162,8 @@ class Rollout:
     prior: Gaussian | None  # p_t, (B, T, S) each; None in bc mode
     posterior: Gaussian | None  # q_t; None in imagination
     final: LatentState
+    # p(s_t | sg(H_t-1), applied a_t-1), only when training with loss.kl_applied > 0
+    prior_applied: Gaussian | None = None
 
     @property
     def latents(self) -> torch.Tensor:
@@ -213,7 +226,8 @@ class WorldModel(nn.Module):
         self, obs: torch.Tensor, expert_actions: torch.Tensor, state: LatentState | None = None,
         generator: torch.Generator | None = None, switch_prob: float | None = None, sample: bool = True,
     ) -> Rollout:
-        """Posterior filtering over o (B, T, O) with the expert's actions a* (B, T, 2).
+        """Posterior filtering over o (B, T, O) with the actions the data's frames followed
+        (B, T, 2): the expert's, or where a disturbance overrode them the applied ones.
 
         ``sample=False`` follows the posterior means without switching (deterministic:
         inspection, decoding, reports).
@@ -221,17 +235,21 @@ class WorldModel(nn.Module):
         b, t_len = obs.shape[:2]
         bc = self.cfg.mode == "bc"
         p_switch = (self.cfg.switch_prob if switch_prob is None else switch_prob) if sample else 0.0
+        applied_kl = not bc and self.cfg.loss.kl_applied > 0
         state = state or self.initial(b, obs.device)
         h, a_policy = state.history, state.action
         a_expert = state.action  # a*_{t-1}; the episode's first step has no expert action before it
-        states, hists, acts, priors, posts = [], [], [], [], []
+        states, hists, acts, priors, posts, priors_applied = [], [], [], [], [], []
         for t in range(t_len):
             post = self.rssm.posterior(obs[:, t], h, a_expert)
             if bc:
                 s = post.mean
             else:
-                prior = self.rssm.prior(_scale_grad(h, self.cfg.loss.history_kl_grad), a_policy)
+                # with kl_applied the policy-side KL reaches the policy (and H_t-1) but not the prior's weights
+                prior = self.rssm.prior(_scale_grad(h, self.cfg.loss.history_kl_grad), a_policy, frozen=applied_kl)
                 priors.append(prior)
+                if applied_kl:
+                    priors_applied.append(self.rssm.prior(h.detach(), a_expert))
                 s = post.rsample(generator) if sample else post.mean
                 if p_switch > 0 and t > 0:
                     use_prior = torch.rand(b, 1, generator=generator, device=obs.device) < p_switch
@@ -247,6 +265,7 @@ class WorldModel(nn.Module):
             states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
             prior=_stack(priors) if priors else None, posterior=_stack(posts),
             final=LatentState(h, states[-1], a_policy),
+            prior_applied=_stack(priors_applied) if priors_applied else None,
         )
 
     def forward(self, batch: dict, generator: torch.Generator | None = None):
@@ -258,7 +277,9 @@ class WorldModel(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The ELBO (negated) over the whole episode: (total, {term: value})."""
         lc = self.cfg.loss
-        rollout = self.observe(self.encode(batch), batch["action"], generator=generator)
+        # the posterior (and the dynamics of kl_applied) see the action that was applied; the
+        # policy imitates the expert's (they differ only on disturbed frames)
+        rollout = self.observe(self.encode(batch), batch.get("applied_action", batch["action"]), generator=generator)
         z, rgb, bev = rollout.latents, batch["rgb"], batch["bev"]
         t_len = z.shape[1]
         if lc.decode_frames is not None and lc.decode_frames < t_len:
@@ -273,6 +294,8 @@ class WorldModel(nn.Module):
             kl_dyn = gaussian_kl(q.detach(), p)  # (B, T)
             kl_rep = gaussian_kl(q, p.detach())  # (B, T)
             kl = lc.kl_dyn * kl_dyn.clamp(min=lc.free_nats_dyn).mean() + lc.kl_rep * kl_rep.clamp(min=lc.free_nats).mean()
+            if rollout.prior_applied is not None:
+                kl = kl + lc.kl_applied * gaussian_kl(q.detach(), rollout.prior_applied).mean()
             terms["kl"] = lc.kl_weight * kl
             terms["kl_raw"] = kl_dyn.mean().detach()  # the unclipped KL, for logging
             total = total + terms["kl"]
