@@ -80,3 +80,13 @@ def test_scenarios_json_lists_routes():
 def test_parser_defaults_are_sane():
     args = build_parser().parse_args(["collect", "--out", "x"])
     assert args.workers == 2 and args.preset == "small" and args.resume is False
+    assert args.action_noise == (0.0, 0.0)
+
+
+def test_collect_action_noise_and_preset_arguments(capsys):
+    args = build_parser().parse_args(["collect", "--out", "x", "--action-noise", "0.1,0.3", "--preset", "small-far"])
+    assert args.action_noise == (0.1, 0.3) and args.preset == "small-far"
+    for bad in ("0.1", "0.1,x", "0.1,1.5"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["collect", "--out", "x", "--action-noise", bad])
+        assert "--action-noise" in capsys.readouterr().err

@@ -113,3 +113,31 @@ def test_json_round_trip():
     ]
     assert DisturbanceSchedule.from_json(text).disturbances == sched.disturbances
     assert len(DisturbanceSchedule.from_json("[]")) == 0
+
+
+def test_action_noise_perturbs_applied_actions_only_off_the_pushes():
+    from wmgen.data.collect import CollectConfig, make_plan
+    from wmgen.sim.config import SENSOR_PRESETS
+    from wmgen.sim.drive import DriveSpec, record_drive
+
+    spec = DriveSpec("highway", 1003, "clear", 30, "30@10:3", action_noise=(0.1, 0.3))
+    rec = record_drive(spec, SENSOR_PRESETS["tiny"])
+    label, applied, pushed = rec.arrays["action"], rec.arrays["applied_action"], rec.arrays["disturbed"]
+    assert rec.steps == 30 and pushed[10:13].all() and pushed.sum() == 3
+    np.testing.assert_allclose(applied[10:13, 0], 30 / 45)  # the push holds the steering ...
+    np.testing.assert_array_equal(applied[10:13, 1], label[10:13, 1])  # ... and leaves the pedal alone
+    noise = (applied - label)[~pushed]
+    assert (noise != 0).mean() > 0.9 and np.abs(applied).max() <= 1.0  # zero only where clipped at ±1
+    assert 0.04 < noise[:, 0].std() < 0.2 and 0.12 < noise[:, 1].std() < 0.5
+    again = record_drive(spec, SENSOR_PRESETS["tiny"])
+    np.testing.assert_array_equal(again.arrays["applied_action"], applied)  # seeded
+    assert json.loads(rec.attrs["action_noise"]) == [0.1, 0.3]
+    clean = record_drive(DriveSpec("highway", 1003, "clear", 30, "30@10:3"), SENSOR_PRESETS["tiny"])
+    off = ~clean.arrays["disturbed"]
+    np.testing.assert_array_equal(clean.arrays["applied_action"][off], clean.arrays["action"][off])
+    # collection: carried into every drive of the plan; absent from old-style arguments when unused
+    args = CollectConfig(out="x", action_noise=(0.1, 0.3)).dataset_args()
+    assert all(e["action_noise"] == [0.1, 0.3] for e in make_plan(args))
+    assert "action_noise" not in CollectConfig(out="x").dataset_args()
+    with pytest.raises(ValueError, match="action_noise"):
+        CollectConfig(out="x", action_noise=(2.0, 0.0))

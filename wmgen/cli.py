@@ -39,6 +39,16 @@ def _shard_range(value: str) -> tuple[int, int]:
     return start, end
 
 
+def _action_noise(value: str) -> tuple[float, float]:
+    try:
+        steer, accel = (float(v) for v in value.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected STEER,ACCEL (two standard deviations), got {value!r}") from None
+    if not (0.0 <= steer <= 1.0 and 0.0 <= accel <= 1.0):
+        raise argparse.ArgumentTypeError(f"both standard deviations must be in [0, 1], got {value!r}")
+    return steer, accel
+
+
 # ----------------------------------------------------------------------------- commands
 
 
@@ -56,6 +66,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         drives_per_shard=args.drives_per_shard,
         appearances=tuple(args.appearances) if args.appearances else None,
         disturbances=args.disturb,
+        action_noise=args.action_noise,
         resume=args.resume,
         shard_range=args.shard_range,
     )
@@ -336,6 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated appearance variants (default: the training set)")
     p.add_argument("--disturb", default="", metavar="SPEC",
                    help="steering disturbances in every drive, e.g. '30@50:3,-30@120:3' (angle@start:frames)")
+    p.add_argument("--action-noise", type=_action_noise, default=(0.0, 0.0), metavar="STEER,ACCEL",
+                   help="DART-style noise: σ of Gaussian noise added to the applied steering and acceleration "
+                        "(action units, [-1, 1] range) on every undisturbed frame; labels stay the expert's "
+                        "(default: 0,0)")
     p.add_argument("--shard-range", type=_shard_range, default=None, metavar="START:END",
                    help="collect only these shards of the plan (cluster fan-out); finish with --resume")
     p.add_argument("--resume", action="store_true", help="finish an interrupted collection in --out")

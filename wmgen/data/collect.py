@@ -70,6 +70,7 @@ class CollectConfig:
     drives_per_shard: int = 4
     appearances: tuple[str, ...] | None = None  # None = wmgen.sim.appearance.TRAIN_APPEARANCES
     disturbances: str = ""  # wmgen.sim.disturbance spec applied to every drive; "" = none
+    action_noise: tuple[float, float] = (0.0, 0.0)  # DriveSpec.action_noise of every drive
     resume: bool = False
     shard_range: tuple[int, int] | str | None = None  # collect only shards [start, end)
 
@@ -89,6 +90,7 @@ class CollectConfig:
                 if isinstance(value, str) or not value:
                     raise ValueError(f"{name} must be a non-empty list of names, got {value!r}")
                 setattr(self, name, tuple(value))
+        self.action_noise = DriveSpec("highway", 0, "clear", 1, action_noise=self.action_noise).action_noise
         if isinstance(self.shard_range, str):
             self.shard_range = parse_shard_range(self.shard_range)
         if self.shard_range is not None:
@@ -112,6 +114,8 @@ class CollectConfig:
             "drives_per_shard": self.drives_per_shard,
             "appearances": list(self.appearances or _default_appearances()),
             "disturbances": self.disturbances,
+            # only when used, so that manifests written before the option still resume
+            **({"action_noise": list(self.action_noise)} if any(self.action_noise) else {}),
         }
 
 
@@ -178,6 +182,7 @@ def make_plan(args: dict) -> list[dict]:
             "appearance": apps[(i // len(scen)) % len(apps)],
             "steps": args["steps"],
             "disturbances": args["disturbances"],
+            **({"action_noise": args["action_noise"]} if "action_noise" in args else {}),
         }
         for i in range(args["episodes"])
     ]
@@ -185,7 +190,8 @@ def make_plan(args: dict) -> list[dict]:
 
 def _spec(entry: dict) -> DriveSpec:
     return DriveSpec(
-        entry["scenario"], entry["seed"], entry["appearance"], entry["steps"], entry["disturbances"]
+        entry["scenario"], entry["seed"], entry["appearance"], entry["steps"], entry["disturbances"],
+        tuple(entry.get("action_noise", (0.0, 0.0))),
     )
 
 

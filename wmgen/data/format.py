@@ -16,7 +16,7 @@ Shard file (plain HDF5: h5py, h5dump, HDFView and friends read it)::
                  complete = True  <- written last, just before the file is renamed into place
     /drives/<NNNNNN>/                   one group per drive; NNNNNN = the drive's plan index
         attrs    scenario, seed, appearance, steps, requested_steps, crashed, off_road,
-                 disturbances (JSON), camera_names (JSON), drive_index,
+                 disturbances (JSON), action_noise (JSON, newer shards), camera_names (JSON), drive_index,
                  bev_class_counts (int64[len(BEV_CLASSES)], pixels per class over the drive)
         rgb             (T, NCAM, H, W, 3) uint8   chunks of 1 frame, gzip level 1
         bev, route      (T, Hb, Wb)        uint8   chunks of 4 frames, gzip level 1

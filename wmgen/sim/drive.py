@@ -5,8 +5,9 @@ returns a ``DriveRecord`` whose fields are the ones a dataset shard stores (see
 ``docs/dev/CONTRACTS.md``); ``wmgen.data`` writes it to disk.
 
 Order of events at frame t: the sensors observe the world, the expert picks its
-action (the label), a scheduled disturbance may override the steering (the
-applied action), and the world advances to frame t + 1. A drive stops early
+action (the label), a scheduled disturbance may override the steering, or else
+``DriveSpec.action_noise`` perturb both channels (the applied action), and the world
+advances to frame t + 1. A drive stops early
 after a crash or after leaving the road (the frame of the event is kept).
 """
 
@@ -47,10 +48,22 @@ class DriveSpec:
     appearance: str
     steps: int
     disturbances: str = ""  # wmgen.sim.disturbance spec, e.g. "30@50:3,-30@120:3"; "" = none
+    # DART-style noise (Laskey et al. 2017): σ of Gaussian noise added to the applied [steering,
+    # acceleration] on every frame no disturbance covers, in action units; the label stays the
+    # expert's. It gives the data actions that vary independently of the state (what a prior
+    # needs to learn what an action does) and the expert's recoveries from the drift it causes.
+    action_noise: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.steps < 1:
             raise ValueError(f"drive steps must be >= 1, got {self.steps}")
+        noise = tuple(float(x) for x in self.action_noise)
+        if len(noise) != 2 or not all(0.0 <= x <= 1.0 for x in noise):
+            raise ValueError(
+                f"action_noise must be two standard deviations in [0, 1] (steering, acceleration), "
+                f"got {self.action_noise!r}"
+            )
+        object.__setattr__(self, "action_noise", noise)
 
 
 @dataclass
@@ -94,6 +107,8 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
     schedule = DisturbanceSchedule(parse_disturbances(spec.disturbances))
     # Sensor noise has its own stream so that it never changes the traffic.
     noise_rng = np.random.default_rng([spec.seed, 0x5E15])
+    action_rng = np.random.default_rng([spec.seed, 0xDA27])
+    action_std = np.asarray(spec.action_noise, dtype=np.float32)
 
     frames: dict[str, list] = {name: [] for name in ARRAY_FIELDS}
     prev_pose = None
@@ -104,6 +119,8 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
         pose = np.asarray(world.ego_pose, dtype=np.float64)
         label = np.asarray(expert.act(), dtype=np.float32)
         applied, active = schedule.apply(t, label)
+        if not active and action_std.any():
+            applied = np.clip(applied + action_std * action_rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
         result = world.step(applied)
 
         frames["rgb"].append(obs["rgb"])
@@ -138,6 +155,7 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
         "crashed": crashed,
         "off_road": off_road,
         "disturbances": schedule.to_json(),
+        "action_noise": json.dumps(list(spec.action_noise)),
         "camera_names": json.dumps([c.name for c in sensors.cameras]),
     }
     constants = {"intrinsics": suite.intrinsics, "extrinsics": suite.extrinsics}
