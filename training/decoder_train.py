@@ -3,7 +3,7 @@ world model, and load such a decoder back only against the model it was trained 
 
 Each step draws ``batch_size`` windows of ``window`` frames (default 12) of the dataset,
 runs the frozen model's posterior means over them —
-``model.observe(model.encode(batch), batch["action"], sample=False).latents``, z (B, T, L) —
+``model.observe(model.encode(batch), batch["applied_action"], sample=False).latents``, z (B, T, L) —
 and takes one AdamW step on ``decoder.loss(z, rgb, bev)``. An exponential moving average
 (EMA) of the trainable weights is kept; it is what each checkpoint's decoder files hold.
 

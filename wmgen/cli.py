@@ -40,13 +40,14 @@ def _shard_range(value: str) -> tuple[int, int]:
 
 
 def _action_noise(value: str) -> tuple[float, float]:
+    from wmgen.sim.drive import check_action_noise
+
     try:
-        steer, accel = (float(v) for v in value.split(","))
+        return check_action_noise(value.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected STEER,ACCEL (two standard deviations), got {value!r}") from None
-    if not (0.0 <= steer <= 1.0 and 0.0 <= accel <= 1.0):
-        raise argparse.ArgumentTypeError(f"both standard deviations must be in [0, 1], got {value!r}")
-    return steer, accel
+        raise argparse.ArgumentTypeError(
+            f"expected STEER,ACCEL, two standard deviations in [0, 1], got {value!r}"
+        ) from None
 
 
 # ----------------------------------------------------------------------------- commands

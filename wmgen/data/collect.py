@@ -47,7 +47,7 @@ from wmgen.data.format import (
 from wmgen.data.manifest import Manifest
 from wmgen.data.synthetic import synthetic_drive  # noqa: F401  (re-exported)
 from wmgen.sim.config import SENSOR_PRESETS, SensorConfig
-from wmgen.sim.drive import DriveRecord, DriveSpec, record_drive
+from wmgen.sim.drive import DriveRecord, DriveSpec, check_action_noise, record_drive
 
 DriveFn = Callable[[DriveSpec, SensorConfig], DriveRecord]
 SEED_STRIDE = 100003
@@ -90,7 +90,7 @@ class CollectConfig:
                 if isinstance(value, str) or not value:
                     raise ValueError(f"{name} must be a non-empty list of names, got {value!r}")
                 setattr(self, name, tuple(value))
-        self.action_noise = DriveSpec("highway", 0, "clear", 1, action_noise=self.action_noise).action_noise
+        self.action_noise = check_action_noise(self.action_noise)
         if isinstance(self.shard_range, str):
             self.shard_range = parse_shard_range(self.shard_range)
         if self.shard_range is not None:

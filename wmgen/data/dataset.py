@@ -17,8 +17,8 @@ bev             (T, Hb, Wb)                int64     class ids 0..4 = BEV_CLASSE
 route           (T, 1, Hb, Wb)             float32   {0, 1}, 1 on the ego's route
 speed           (T, 1)                     float32   m/s, >= 0
 action          (T, 2)                     float32   expert [steering, acceleration], [-1, 1]
-applied_action  (T, 2)                     float32   the action applied: the expert's, or a
-                                                     disturbance's steering where one overrode it
+applied_action  (T, 2)                     float32   the action applied: the expert's, except
+                                                     where a disturbance or action noise changed it
 ego_motion      (T, 6)                     float32   pose of frame t in frame t-1's ego frame:
                                                      dx, dy, dz [m], droll, dpitch, dyaw [rad];
                                                      zero at the drive's first frame

@@ -73,7 +73,7 @@ class LossConfig:
     # expert data the action is nearly a function of the history, and the prior learned to ignore it
     # (docs/results.md, session 4: swapping a_t-1 moved its mean 3-6 % of what swapping H_t-1 did),
     # which bounds how much the policy-side KL can teach. With data whose applied actions leave the
-    # expert's (``wmgen collect --disturb``) and kl_applied > 0, this term alone trains the prior's
+    # expert's (``wmgen collect --action-noise`` or ``--disturb``) and kl_applied > 0, this term alone trains the prior's
     # weights; the policy-side KL keeps training the policy through a_t-1 but no longer the prior,
     # which would otherwise learn that the action does not matter. 0 = the paper.
     kl_applied: float = 0.0
@@ -223,11 +223,12 @@ class WorldModel(nn.Module):
         )
 
     def observe(
-        self, obs: torch.Tensor, expert_actions: torch.Tensor, state: LatentState | None = None,
+        self, obs: torch.Tensor, actions: torch.Tensor, state: LatentState | None = None,
         generator: torch.Generator | None = None, switch_prob: float | None = None, sample: bool = True,
     ) -> Rollout:
         """Posterior filtering over o (B, T, O) with the actions the data's frames followed
-        (B, T, 2): the expert's, or where a disturbance overrode them the applied ones.
+        (B, T, 2): the applied ones, which are the expert's except where a disturbance or
+        action noise changed them.
 
         ``sample=False`` follows the posterior means without switching (deterministic:
         inspection, decoding, reports).
@@ -238,10 +239,10 @@ class WorldModel(nn.Module):
         applied_kl = not bc and self.cfg.loss.kl_applied > 0
         state = state or self.initial(b, obs.device)
         h, a_policy = state.history, state.action
-        a_expert = state.action  # a*_{t-1}; the episode's first step has no expert action before it
+        a_applied = state.action  # a_{t-1} as applied; the episode's first step has none before it
         states, hists, acts, priors, posts, priors_applied = [], [], [], [], [], []
         for t in range(t_len):
-            post = self.rssm.posterior(obs[:, t], h, a_expert)
+            post = self.rssm.posterior(obs[:, t], h, a_applied)
             if bc:
                 s = post.mean
             else:
@@ -249,7 +250,7 @@ class WorldModel(nn.Module):
                 prior = self.rssm.prior(_scale_grad(h, self.cfg.loss.history_kl_grad), a_policy, frozen=applied_kl)
                 priors.append(prior)
                 if applied_kl:
-                    priors_applied.append(self.rssm.prior(h.detach(), a_expert))
+                    priors_applied.append(self.rssm.prior(h.detach(), a_applied))
                 s = post.rsample(generator) if sample else post.mean
                 if p_switch > 0 and t > 0:
                     use_prior = torch.rand(b, 1, generator=generator, device=obs.device) < p_switch
@@ -260,7 +261,7 @@ class WorldModel(nn.Module):
             acts.append(a)
             posts.append(post)
             h = self.rssm.history(h, s, a)
-            a_policy, a_expert = self._to_prior(a), expert_actions[:, t]
+            a_policy, a_applied = self._to_prior(a), actions[:, t]
         return Rollout(
             states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
             prior=_stack(priors) if priors else None, posterior=_stack(posts),
@@ -278,7 +279,7 @@ class WorldModel(nn.Module):
         """The ELBO (negated) over the whole episode: (total, {term: value})."""
         lc = self.cfg.loss
         # the posterior (and the dynamics of kl_applied) see the action that was applied; the
-        # policy imitates the expert's (they differ only on disturbed frames)
+        # policy imitates the expert's (they differ only on disturbed or noised frames)
         rollout = self.observe(self.encode(batch), batch.get("applied_action", batch["action"]), generator=generator)
         z, rgb, bev = rollout.latents, batch["rgb"], batch["bev"]
         t_len = z.shape[1]

@@ -39,6 +39,19 @@ ARRAY_FIELDS: dict[str, tuple[str, int | None]] = {
 """Per-frame arrays of a drive, leading dimension T (frames)."""
 
 
+def check_action_noise(value) -> tuple[float, float]:
+    """``(σ steering, σ acceleration)``, both in [0, 1] action units, as floats; ValueError otherwise."""
+    try:
+        noise = tuple(float(x) for x in value)
+    except (TypeError, ValueError):
+        noise = ()
+    if len(noise) != 2 or not all(0.0 <= x <= 1.0 for x in noise):
+        raise ValueError(
+            f"action_noise must be two standard deviations in [0, 1] (steering, acceleration), got {value!r}"
+        )
+    return noise
+
+
 @dataclass(frozen=True)
 class DriveSpec:
     """What to drive: everything needed to reproduce a drive exactly."""
@@ -57,13 +70,7 @@ class DriveSpec:
     def __post_init__(self) -> None:
         if self.steps < 1:
             raise ValueError(f"drive steps must be >= 1, got {self.steps}")
-        noise = tuple(float(x) for x in self.action_noise)
-        if len(noise) != 2 or not all(0.0 <= x <= 1.0 for x in noise):
-            raise ValueError(
-                f"action_noise must be two standard deviations in [0, 1] (steering, acceleration), "
-                f"got {self.action_noise!r}"
-            )
-        object.__setattr__(self, "action_noise", noise)
+        object.__setattr__(self, "action_noise", check_action_noise(self.action_noise))
 
 
 @dataclass
