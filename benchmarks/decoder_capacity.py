@@ -4,7 +4,8 @@ Each of N real frames of a dataset gets its own free latent code; the StyleGAN d
 and the codes are trained together to reconstruct the frames (RGB + BEV, the decoder's
 own loss). A decoder that fits here but not on a world model's latents is limited by
 what the latents carry, not by its architecture. Compares the plain decoder with the
-``spatial_input`` and ``skip`` options (same seed, batches and steps).
+``spatial_input`` and ``skip`` options, each with and without StyleGAN's equalized learning
+rate (same seed, batches and steps).
 
     python benchmarks/decoder_capacity.py --data data/small256 [--frames 32] [--steps 300]
 
@@ -24,7 +25,13 @@ from wmgen.decoders.base import DecoderSpec
 from wmgen.decoders.registry import build_decoder
 from wmgen.fileio import atomic_write_json
 
-VARIANTS = {"plain": {}, "spatial_input": {"spatial_input": True}, "spatial_input+skip": {"spatial_input": True, "skip": True}}
+VARIANTS = {
+    "plain": {},
+    "spatial_input": {"spatial_input": True},
+    "spatial_input+skip": {"spatial_input": True, "skip": True},
+    "plain, no equalized lr": {"equalized_lr": False},
+    "spatial_input+skip, no equalized lr": {"spatial_input": True, "skip": True, "equalized_lr": False},
+}
 
 
 def fit(rgb, bev, spec, options: dict, config: dict, steps: int, batch: int, seed: int) -> dict:
@@ -81,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, options in VARIANTS.items():
         results[name] = fit(rgb, bev, spec, options, config, args.steps, args.batch_size, args.seed)
         r = results[name]
-        print(f"{name:20s} RGB loss {r['rgb_loss']:.4f}  BEV loss {r['bev_loss']:.3f}  PSNR {r['psnr_db']:.1f} dB  "
+        print(f"{name:36s} RGB loss {r['rgb_loss']:.4f}  BEV loss {r['bev_loss']:.3f}  PSNR {r['psnr_db']:.1f} dB  "
               f"BEV accuracy {r['bev_accuracy']:.3f}  ({r['seconds']:.0f} s)", flush=True)
     atomic_write_json(args.out, {"args": vars(args), "results": results})
     print(f"wrote {args.out}")

@@ -124,3 +124,31 @@ def test_stylegan_spatial_input_and_skip():
         loss.backward()
         opt.step()
     assert dec.loss(z, rgb, bev)[0] < before
+
+
+def test_stylegan_without_equalized_lr_starts_the_same_and_learns_faster():
+    """equalized_lr=False stores the He-scaled weights: the same function at the same seed,
+    but one Adam step of the same lr moves the output further (a layer changes ~lr/scale,
+    not ~lr, relative to its size)."""
+    z, rgb, bev = _targets()
+    decs = {}
+    for eq in (True, False):
+        torch.manual_seed(0)
+        decs[eq] = build_decoder("stylegan", SPEC, {**SMALL["stylegan"], "equalized_lr": eq})
+    conv = decs[False].rgb_branch.blocks[0].conv1
+    assert conv.scale == 1.0 and decs[True].rgb_branch.blocks[0].conv1.scale < 1.0
+    with torch.no_grad():
+        start = {eq: d(z).rgb.clone() for eq, d in decs.items()}
+    assert torch.allclose(start[True], start[False], atol=1e-5)
+    moved = {}
+    for eq, dec in decs.items():
+        opt = torch.optim.Adam(dec.parameters(), lr=1e-3)
+        loss, _ = dec.loss(z, rgb, bev)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            moved[eq] = float((dec(z).rgb - start[eq]).abs().mean())
+    assert moved[False] > 1.5 * moved[True]  # measured: 2.0x at this size
+    # and the field round-trips through a checkpoint's config
+    assert build_decoder("stylegan", SPEC, {**SMALL["stylegan"], "equalized_lr": False}).config.equalized_lr is False

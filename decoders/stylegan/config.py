@@ -25,6 +25,15 @@ class StyleGANConfig:
     # StyleGAN2's "skip" generator: each scale's output adds the upsampled output of the scale
     # below, so the finest image is a sum of coarse-to-fine residuals.
     skip: bool = False
+    # StyleGAN's equalized learning rate: weights start as N(0, 1) and are scaled by 1/sqrt(fan_in)
+    # at run time, so Adam changes every layer by about ``lr`` relative to its scale per step. At
+    # the world model's lr (6e-4) and a CPU run's 2000 steps that is slow: the jointly trained
+    # decoder ends below a constant mean frame in PSNR. False stores the scaled weights instead
+    # (same initial function), so each step changes a convolution's weights sqrt(fan_in) times
+    # more relative to their size (4-24x in the small preset; less at the output, after
+    # demodulation and with the unscaled affine and bias parameters).
+    # True is the default so that checkpoints written before this field load unchanged.
+    equalized_lr: bool = True
 
     def __post_init__(self) -> None:
         if self.mapping_layers < 1:

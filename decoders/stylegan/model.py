@@ -5,9 +5,10 @@ head at every scale so the ELBO supervises coarse and fine detail alike.
 z (B, T, L) → mapping MLP → style w → two synthesis branches (camera RGB, BEV
 logits), each: learned constant (C, h0, w0) → [×2 upsample, 2 modulated 3×3 convs]×k
 → 1×1 heads at every scale. Frames decode independently; the history inside z
-carries the time context. Two options for short trainings (config): ``spatial_input``
-adds a linear map of w to the constant, and ``skip`` makes each scale's head a residual
-over the upsampled coarser output (StyleGAN2's skip generator).
+carries the time context. Three options for short trainings (config): ``spatial_input``
+adds a linear map of w to the constant, ``skip`` makes each scale's head a residual
+over the upsampled coarser output (StyleGAN2's skip generator), and ``equalized_lr=False``
+stores the convolutions' weights at their scale instead of StyleGAN's run-time scaling.
 """
 
 from __future__ import annotations
@@ -33,13 +34,17 @@ def upsample_plan(height: int, width: int, min_base: int = 4) -> tuple[int, int,
 class ModulatedConv2d(nn.Module):
     """Convolution whose input channels are scaled per sample by the style (with demodulation)."""
 
-    def __init__(self, cin: int, cout: int, kernel: int, style_dim: int, demodulate: bool = True) -> None:
+    def __init__(
+        self, cin: int, cout: int, kernel: int, style_dim: int, demodulate: bool = True, equalized_lr: bool = True
+    ) -> None:
         super().__init__()
-        self.weight = nn.Parameter(torch.randn(cout, cin, kernel, kernel))
+        he = 1.0 / math.sqrt(cin * kernel * kernel)
+        # equalized: store N(0, 1) and scale at run time; plain: store the scaled weights
+        self.weight = nn.Parameter(torch.randn(cout, cin, kernel, kernel) * (1.0 if equalized_lr else he))
         self.bias = nn.Parameter(torch.zeros(cout))
         self.affine = nn.Linear(style_dim, cin)
         nn.init.ones_(self.affine.bias)  # start as an unmodulated convolution
-        self.scale = 1.0 / math.sqrt(cin * kernel * kernel)
+        self.scale = he if equalized_lr else 1.0
         self.demodulate = demodulate
         self.padding = kernel // 2
 
@@ -56,11 +61,11 @@ class ModulatedConv2d(nn.Module):
 
 
 class StyleBlock(nn.Module):
-    def __init__(self, cin: int, cout: int, style_dim: int, upsample: bool) -> None:
+    def __init__(self, cin: int, cout: int, style_dim: int, upsample: bool, equalized_lr: bool = True) -> None:
         super().__init__()
         self.upsample = upsample
-        self.conv1 = ModulatedConv2d(cin, cout, 3, style_dim)
-        self.conv2 = ModulatedConv2d(cout, cout, 3, style_dim)
+        self.conv1 = ModulatedConv2d(cin, cout, 3, style_dim, equalized_lr=equalized_lr)
+        self.conv2 = ModulatedConv2d(cout, cout, 3, style_dim, equalized_lr=equalized_lr)
 
     def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         if self.upsample:
@@ -80,9 +85,13 @@ class SynthesisBranch(nn.Module):
         self.base = nn.Linear(style_dim, chans[0] * h0 * w0) if cfg.spatial_input else None
         self.skip = cfg.skip
         self.blocks = nn.ModuleList(
-            StyleBlock(chans[max(i - 1, 0)], chans[i], style_dim, upsample=i > 0) for i in range(k + 1)
+            StyleBlock(chans[max(i - 1, 0)], chans[i], style_dim, upsample=i > 0, equalized_lr=cfg.equalized_lr)
+            for i in range(k + 1)
         )
-        self.heads = nn.ModuleList(ModulatedConv2d(c, out_channels, 1, style_dim, demodulate=False) for c in chans)
+        self.heads = nn.ModuleList(
+            ModulatedConv2d(c, out_channels, 1, style_dim, demodulate=False, equalized_lr=cfg.equalized_lr)
+            for c in chans
+        )
 
     def forward(self, w: torch.Tensor) -> list[torch.Tensor]:
         """w (N, style) → outputs at every scale, coarse to fine: [(N, out, h_i, w_i)]."""
