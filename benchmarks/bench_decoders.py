@@ -12,7 +12,9 @@ decoder); each decoder decodes them and is scored against the real frames
 temporal consistency, and decode speed (frames/s, after one untimed warm-up call, with
 ``--threads`` torch threads). A decoder-free reference row predicts every frame as the
 episode's mean real frame and per-pixel majority BEV class (it sees the real frames, so
-it is a bar to clear, not a model). Decoders: ``stylegan`` = the checkpoint's jointly trained
+it is a bar to clear, not a model). With ``--reference-data DIR`` (the training drives) a second
+reference predicts every frame as one constant image, the mean frame and per-pixel majority BEV
+class of up to 16 of those drives: what a decoder that ignores its latent would learn. Decoders: ``stylegan`` = the checkpoint's jointly trained
 decoder; ``diffusion`` = a folder written by ``wmgen train-decoder`` (``--diffusion``).
 
 Targets from the issue (a benchmark, not a test): StyleGAN PSNR >= 25 dB and BEV mIoU
@@ -39,6 +41,7 @@ from wmgen.studio.imagine import warm_up
 from wmgen.studio.quality import mean_metrics, reconstruction_metrics
 
 BASELINE = "reference: episode-mean frame (no model)"
+CONSTANT = "reference: training-set mean frame (no model)"
 TARGETS = {"psnr_db": 25.0, "bev_miou": 0.8}  # for stylegan, from the issue
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -48,6 +51,22 @@ def decode_timed(decoder, latents: torch.Tensor, steps: int | None) -> tuple:
     t0 = time.perf_counter()
     out = decode_latents(decoder, latents, steps, generator=torch.Generator().manual_seed(0))
     return out, time.perf_counter() - t0
+
+
+def training_mean_frame(data, max_drives: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """(mean RGB frame in [0, 1] (NCAM, H, W, 3), majority BEV class per cell (Hb, Wb)) over up
+    to ``max_drives`` drives of ``data``, spread evenly over its drives."""
+    drives = [int(d["index"]) for d in recorded_drives(data)]
+    pick = drives[:: max(1, len(drives) // max_drives)][:max_drives]
+    rgb_sum, counts, frames = None, None, 0
+    for i in pick:
+        ep = load_recorded(data, i)
+        r = ep.rgb.astype(np.float64).sum(0) / 255.0
+        c = np.stack([(ep.bev == k).sum(0) for k in range(len(BEV_CLASSES))])
+        rgb_sum = r if rgb_sum is None else rgb_sum + r
+        counts = c if counts is None else counts + c
+        frames += ep.frames
+    return (rgb_sum / frames).astype(np.float32), counts.argmax(0)
 
 
 def bench(args: argparse.Namespace) -> dict:
@@ -66,6 +85,7 @@ def bench(args: argparse.Namespace) -> dict:
         int(d["index"]) for d in recorded_drives(args.data)
     )
     rows: dict[str, list[dict]] = {name: [] for name in decoders}
+    constant = training_mean_frame(args.reference_data) if getattr(args, "reference_data", None) else None
     for i in ids:
         ep = load_recorded(args.data, i)
         check_sensors(ep, meta.get("sensors"), f"checkpoint {meta['path']}")
@@ -96,6 +116,15 @@ def bench(args: argparse.Namespace) -> dict:
         m = reconstruction_metrics(ep.rgb[:n], mean_rgb, ep.bev[:n], majority, BEV_CLASSES)
         m.update(decode_fps=None, drive=i, scenario=ep.scenario, appearance=ep.appearance)
         rows.setdefault(BASELINE, []).append(m)
+        if constant is not None:
+            c_rgb, c_bev = constant
+            if c_rgb.shape != ep.rgb.shape[1:] or c_bev.shape != ep.bev.shape[1:]:
+                raise SystemExit(f"--reference-data {args.reference_data}: its frames {c_rgb.shape} / BEV "
+                                 f"{c_bev.shape} differ from {args.data}'s; give drives of the same sensors")
+            m = reconstruction_metrics(ep.rgb[:n], np.broadcast_to(c_rgb, ep.rgb[:n].shape), ep.bev[:n],
+                                       np.broadcast_to(c_bev, ep.bev[:n].shape), BEV_CLASSES)
+            m.update(decode_fps=None, drive=i, scenario=ep.scenario, appearance=ep.appearance)
+            rows.setdefault(CONSTANT, []).append(m)
     results = {}
     for name, per_episode in rows.items():
         mean = mean_metrics(per_episode)
@@ -110,6 +139,7 @@ def bench(args: argparse.Namespace) -> dict:
         "checkpoint_git_commit": meta.get("provenance", {}).get("git_commit"),
         "data": str(args.data),
         "episodes": list(ids),
+        "reference_data": str(args.reference_data) if getattr(args, "reference_data", None) else None,
         "frames_per_episode": args.frames,
         "steps_diffusion": args.steps_diffusion,
         "torch_threads": args.threads,
@@ -178,6 +208,8 @@ def main() -> None:
         help="a diffusion decoder folder (wmgen train-decoder)",
     )
     p.add_argument("--steps-diffusion", type=int, default=None, help="diffusion sampling steps")
+    p.add_argument("--reference-data", default=None, metavar="DIR",
+                   help="training drives: adds a constant-image reference row (their mean frame)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", default=str(RESULTS / "decoders.json"))
     args = p.parse_args()

@@ -240,6 +240,7 @@ def test_bench_decoders_runs_on_tiny(tiny_dataset, tiny_checkpoint):
         diffusion=None,
         steps_diffusion=None,
         threads=1,
+        reference_data=str(tiny_dataset),
     )
     res = bench.bench(args)
     sg = res["decoders"]["stylegan"]
@@ -247,10 +248,16 @@ def test_bench_decoders_runs_on_tiny(tiny_dataset, tiny_checkpoint):
     assert sg["targets"]["psnr_db"]["target"] == 25.0 and sg["mean"]["decode_fps"] > 0
     ref = res["decoders"][bench.BASELINE]["mean"]
     assert 0 < ref["psnr_db"] < 100 and 0 < ref["bev_miou"] <= 1
+    # the constant image: one frame for every frame, so it scores below the per-episode mean
+    const = res["decoders"][bench.CONSTANT]["mean"]
+    assert 0 < const["psnr_db"] <= ref["psnr_db"] + 1e-6 and const["temporal_consistency"] > 0
+    mean_rgb, majority = bench.training_mean_frame(tiny_dataset)
+    assert mean_rgb.shape == (1, 32, 32, 3) and 0 <= mean_rgb.min() and mean_rgb.max() <= 1
+    assert majority.shape == (32, 32)
     table = bench.markdown(res)
     assert (
-        table.count("\n| ") == 3 and "not met" in table
-    )  # header + 2 rows; a 2-step model misses them
+        table.count("\n| ") == 4 and "not met" in table
+    )  # header + 3 rows; a 2-step model misses them
 
 
 def test_decode_with_a_posthoc_diffusion_decoder(tiny_dataset, tiny_checkpoint, tmp_path, capsys):
