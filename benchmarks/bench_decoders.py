@@ -14,8 +14,9 @@ temporal consistency, and decode speed (frames/s, after one untimed warm-up call
 episode's mean real frame and per-pixel majority BEV class (it sees the real frames, so
 it is a bar to clear, not a model). With ``--reference-data DIR`` (the training drives) a second
 reference predicts every frame as one constant image, the mean frame and per-pixel majority BEV
-class of up to 16 of those drives: what a decoder that ignores its latent would learn. Decoders: ``stylegan`` = the checkpoint's jointly trained
-decoder; ``diffusion`` = a folder written by ``wmgen train-decoder`` (``--diffusion``).
+class of up to 16 of those drives: what a decoder that ignores its latent would learn.
+Decoders: ``stylegan`` = the checkpoint's jointly trained decoder; ``diffusion`` = a folder
+written by ``wmgen train-decoder`` (``--diffusion``).
 
 Targets from the issue (a benchmark, not a test): StyleGAN PSNR >= 25 dB and BEV mIoU
 >= 0.8 on held-out episodes.
@@ -53,20 +54,30 @@ def decode_timed(decoder, latents: torch.Tensor, steps: int | None) -> tuple:
     return out, time.perf_counter() - t0
 
 
+def _frame_stats(rgb: np.ndarray, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sum of the RGB frames in [0, 1] (NCAM, H, W, 3), count of each BEV class per cell (C, Hb, Wb))."""
+    counts = np.stack([(bev == c).sum(0) for c in range(len(BEV_CLASSES))])
+    return rgb.astype(np.float64).sum(0) / 255.0, counts
+
+
 def training_mean_frame(data, max_drives: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """(mean RGB frame in [0, 1] (NCAM, H, W, 3), majority BEV class per cell (Hb, Wb)) over up
     to ``max_drives`` drives of ``data``, spread evenly over its drives."""
     drives = [int(d["index"]) for d in recorded_drives(data)]
     pick = drives[:: max(1, len(drives) // max_drives)][:max_drives]
-    rgb_sum, counts, frames = None, None, 0
-    for i in pick:
-        ep = load_recorded(data, i)
-        r = ep.rgb.astype(np.float64).sum(0) / 255.0
-        c = np.stack([(ep.bev == k).sum(0) for k in range(len(BEV_CLASSES))])
-        rgb_sum = r if rgb_sum is None else rgb_sum + r
-        counts = c if counts is None else counts + c
+    stats, frames = [], 0
+    for ep in (load_recorded(data, i) for i in pick):
+        stats.append(_frame_stats(ep.rgb, ep.bev))
         frames += ep.frames
-    return (rgb_sum / frames).astype(np.float32), counts.argmax(0)
+    return (sum(r for r, _ in stats) / frames).astype(np.float32), sum(c for _, c in stats).argmax(0)
+
+
+def _constant_row(ep, drive: int, n: int, rgb: np.ndarray, bev: np.ndarray) -> dict:
+    """Metrics of predicting each of ``ep``'s first n frames as the one image ``rgb`` / ``bev``."""
+    m = reconstruction_metrics(ep.rgb[:n], np.broadcast_to(rgb, ep.rgb[:n].shape), ep.bev[:n],
+                               np.broadcast_to(bev, ep.bev[:n].shape), BEV_CLASSES)
+    m.update(decode_fps=None, drive=drive, scenario=ep.scenario, appearance=ep.appearance)
+    return m
 
 
 def bench(args: argparse.Namespace) -> dict:
@@ -85,7 +96,7 @@ def bench(args: argparse.Namespace) -> dict:
         int(d["index"]) for d in recorded_drives(args.data)
     )
     rows: dict[str, list[dict]] = {name: [] for name in decoders}
-    constant = training_mean_frame(args.reference_data) if getattr(args, "reference_data", None) else None
+    constant = training_mean_frame(args.reference_data) if args.reference_data else None
     for i in ids:
         ep = load_recorded(args.data, i)
         check_sensors(ep, meta.get("sensors"), f"checkpoint {meta['path']}")
@@ -110,21 +121,13 @@ def bench(args: argparse.Namespace) -> dict:
             )
         # a decoder-free reference: every frame predicted as the episode's mean real frame and
         # per-pixel majority BEV class; a decoder near it has learned little beyond the average
-        mean_rgb = np.broadcast_to(ep.rgb[:n].astype(np.float32).mean(0) / 255.0, ep.rgb[:n].shape)
-        counts = np.stack([(ep.bev[:n] == c).sum(0) for c in range(len(BEV_CLASSES))])
-        majority = np.broadcast_to(counts.argmax(0), ep.bev[:n].shape)
-        m = reconstruction_metrics(ep.rgb[:n], mean_rgb, ep.bev[:n], majority, BEV_CLASSES)
-        m.update(decode_fps=None, drive=i, scenario=ep.scenario, appearance=ep.appearance)
-        rows.setdefault(BASELINE, []).append(m)
+        rgb_sum, counts = _frame_stats(ep.rgb[:n], ep.bev[:n])
+        rows.setdefault(BASELINE, []).append(_constant_row(ep, i, n, (rgb_sum / n).astype(np.float32), counts.argmax(0)))
         if constant is not None:
-            c_rgb, c_bev = constant
-            if c_rgb.shape != ep.rgb.shape[1:] or c_bev.shape != ep.bev.shape[1:]:
-                raise SystemExit(f"--reference-data {args.reference_data}: its frames {c_rgb.shape} / BEV "
-                                 f"{c_bev.shape} differ from {args.data}'s; give drives of the same sensors")
-            m = reconstruction_metrics(ep.rgb[:n], np.broadcast_to(c_rgb, ep.rgb[:n].shape), ep.bev[:n],
-                                       np.broadcast_to(c_bev, ep.bev[:n].shape), BEV_CLASSES)
-            m.update(decode_fps=None, drive=i, scenario=ep.scenario, appearance=ep.appearance)
-            rows.setdefault(CONSTANT, []).append(m)
+            if constant[0].shape != ep.rgb.shape[1:] or constant[1].shape != ep.bev.shape[1:]:
+                raise SystemExit(f"--reference-data {args.reference_data}: its frames {constant[0].shape} / BEV "
+                                 f"{constant[1].shape} differ from {args.data}'s; give drives of the same sensors")
+            rows.setdefault(CONSTANT, []).append(_constant_row(ep, i, n, *constant))
     results = {}
     for name, per_episode in rows.items():
         mean = mean_metrics(per_episode)
@@ -139,7 +142,7 @@ def bench(args: argparse.Namespace) -> dict:
         "checkpoint_git_commit": meta.get("provenance", {}).get("git_commit"),
         "data": str(args.data),
         "episodes": list(ids),
-        "reference_data": str(args.reference_data) if getattr(args, "reference_data", None) else None,
+        "reference_data": str(args.reference_data) if args.reference_data else None,
         "frames_per_episode": args.frames,
         "steps_diffusion": args.steps_diffusion,
         "torch_threads": args.threads,
