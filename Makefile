@@ -43,11 +43,13 @@ bench: install
 	$(BIN)/python benchmarks/bench_sensors.py
 	$(BIN)/python benchmarks/bench_expert.py
 
-# Decoder quality on held-out drives (seed 999, never used for training): benchmarks/results/decoders.*
+# Decoder quality on held-out drives (seed 999, never used for training; 4 scenarios x 4 appearances):
+# benchmarks/results/decoders.*; the reference rows built from the training drives need data/small256
 bench-decoders: install
-	$(BIN)/wmgen collect --out out/heldout-small --preset small --episodes 4 --steps 100 --seed 999 \
+	$(BIN)/wmgen collect --out out/heldout16 --preset small --episodes 16 --steps 100 --seed 999 \
 		--workers 2 --resume --quiet
-	$(BIN)/python benchmarks/bench_decoders.py --checkpoint checkpoints/small-wm --data out/heldout-small
+	$(BIN)/python benchmarks/bench_decoders.py --checkpoint checkpoints/small-wm --data out/heldout16 \
+		--diffusion checkpoints/small-wm-diffusion $(if $(wildcard data/small256),--reference-data data/small256)
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

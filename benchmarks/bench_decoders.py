@@ -1,7 +1,7 @@
 """Benchmark decoders: reconstruction quality and speed on held-out episodes.
 
 Run:  .venv/bin/python benchmarks/bench_decoders.py --checkpoint checkpoints/small-wm \\
-          --data /work/runs/heldout-small [--diffusion DIR] [--steps-diffusion N]
+          --data out/heldout16 [--diffusion DIR] [--steps-diffusion N]
 Writes benchmarks/results/decoders.json and decoders.md (a markdown table) and prints it.
 
 Held-out episodes are drives the world model never trained on, e.g. a fresh
@@ -12,9 +12,12 @@ decoder); each decoder decodes them and is scored against the real frames
 temporal consistency, and decode speed (frames/s, after one untimed warm-up call, with
 ``--threads`` torch threads). A decoder-free reference row predicts every frame as the
 episode's mean real frame and per-pixel majority BEV class (it sees the real frames, so
-it is a bar to clear, not a model). With ``--reference-data DIR`` (the training drives) a second
-reference predicts every frame as one constant image, the mean frame and per-pixel majority BEV
-class of up to 16 of those drives: what a decoder that ignores its latent would learn.
+it is a bar to clear, not a model). With ``--reference-data DIR`` (the training drives) two more:
+every frame predicted as one constant image, the mean frame and per-pixel majority BEV class of
+all those drives (what a decoder that ignores its latent would learn), and as the mean frame of
+the training drives of the same scenario and appearance (what a decoder would draw that knew
+only those two labels; the appearance — clear, overcast, dusk, haze — sets the colours of most
+pixels).
 Decoders: ``stylegan`` = the checkpoint's jointly trained decoder; ``diffusion`` = a folder
 written by ``wmgen train-decoder`` (``--diffusion``).
 
@@ -43,6 +46,7 @@ from wmgen.studio.quality import mean_metrics, reconstruction_metrics
 
 BASELINE = "reference: episode-mean frame (no model)"
 CONSTANT = "reference: training-set mean frame (no model)"
+GROUP = "reference: training mean frame of the drive's scenario + appearance (no model, given both)"
 TARGETS = {"psnr_db": 25.0, "bev_miou": 0.8}  # for stylegan, from the issue
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -60,16 +64,29 @@ def _frame_stats(rgb: np.ndarray, bev: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return rgb.astype(np.float64).sum(0) / 255.0, counts
 
 
-def training_mean_frame(data, max_drives: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    """(mean RGB frame in [0, 1] (NCAM, H, W, 3), majority BEV class per cell (Hb, Wb)) over up
-    to ``max_drives`` drives of ``data``, spread evenly over its drives."""
-    drives = [int(d["index"]) for d in recorded_drives(data)]
-    pick = drives[:: max(1, len(drives) // max_drives)][:max_drives]
-    stats, frames = [], 0
-    for ep in (load_recorded(data, i) for i in pick):
-        stats.append(_frame_stats(ep.rgb, ep.bev))
-        frames += ep.frames
-    return (sum(r for r, _ in stats) / frames).astype(np.float32), sum(c for _, c in stats).argmax(0)
+def training_frame_sums(data) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]]:
+    """Per (scenario, appearance) of ``data``'s drives, all of them: (sum of the RGB frames in
+    [0, 1] (NCAM, H, W, 3), count of each BEV class per cell (C, Hb, Wb), frames)."""
+    sums: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
+    for d in recorded_drives(data):
+        ep = load_recorded(data, int(d["index"]))
+        rgb, counts = _frame_stats(ep.rgb, ep.bev)
+        key = (ep.scenario, ep.appearance)
+        if key in sums:
+            r0, c0, n0 = sums[key]
+            rgb, counts, frames = r0 + rgb, c0 + counts, n0 + ep.frames
+        else:
+            frames = ep.frames
+        sums[key] = (rgb, counts, frames)
+    return sums
+
+
+def mean_frame(sums: dict, keys=None) -> tuple[np.ndarray, np.ndarray]:
+    """(mean RGB frame in [0, 1] (NCAM, H, W, 3), majority BEV class per cell (Hb, Wb)) over the
+    groups ``keys`` of ``training_frame_sums`` (default: all of them)."""
+    picked = [sums[k] for k in (sums if keys is None else keys)]
+    frames = sum(n for _, _, n in picked)
+    return (sum(r for r, _, _ in picked) / frames).astype(np.float32), sum(c for _, c, _ in picked).argmax(0)
 
 
 def _constant_row(ep, drive: int, n: int, rgb: np.ndarray, bev: np.ndarray) -> dict:
@@ -96,7 +113,8 @@ def bench(args: argparse.Namespace) -> dict:
         int(d["index"]) for d in recorded_drives(args.data)
     )
     rows: dict[str, list[dict]] = {name: [] for name in decoders}
-    constant = training_mean_frame(args.reference_data) if args.reference_data else None
+    sums = training_frame_sums(args.reference_data) if args.reference_data else None
+    constant = mean_frame(sums) if sums else None
     for i in ids:
         ep = load_recorded(args.data, i)
         check_sensors(ep, meta.get("sensors"), f"checkpoint {meta['path']}")
@@ -128,6 +146,12 @@ def bench(args: argparse.Namespace) -> dict:
                 raise SystemExit(f"--reference-data {args.reference_data}: its frames {constant[0].shape} / BEV "
                                  f"{constant[1].shape} differ from {args.data}'s; give drives of the same sensors")
             rows.setdefault(CONSTANT, []).append(_constant_row(ep, i, n, *constant))
+            # what a decoder that recognised only the scenario and the appearance would draw
+            # (falls back to the whole set's mean for a combination no training drive has)
+            key = (ep.scenario, ep.appearance)
+            row = _constant_row(ep, i, n, *(mean_frame(sums, [key]) if key in sums else constant))
+            row["reference_group"] = list(key) if key in sums else "all"
+            rows.setdefault(GROUP, []).append(row)
     results = {}
     for name, per_episode in rows.items():
         mean = mean_metrics(per_episode)
@@ -176,6 +200,14 @@ def markdown(res: dict) -> str:
             f"{f(m['bev_miou'], '.3f')} | {ious} | {f(m['temporal_consistency'], '.4f')} | "
             f"{f(m['decode_fps'], '.0f')} |"
         )
+    # the appearance sets the colour of most pixels: PSNR per appearance shows which ones a
+    # decoder tells apart (mean over the drives of each; a drive's PSNR is its frames' mean)
+    apps = sorted({e["appearance"] for r in res["decoders"].values() for e in r["episodes"]})
+    lines += ["", "RGB PSNR (dB) by appearance (drives):", "",
+              "| decoder | " + " | ".join(apps) + " |", "|---" * (1 + len(apps)) + "|"]
+    for name, r in res["decoders"].items():
+        by = [[e["psnr_db"] for e in r["episodes"] if e["appearance"] == a] for a in apps]
+        lines.append(f"| {name} | " + " | ".join(f"{np.mean(v):.2f} ({len(v)})" if v else "n/a" for v in by) + " |")
     t = res["decoders"]["stylegan"].get("targets", {})
     if t:
         lines += [

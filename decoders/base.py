@@ -75,5 +75,44 @@ class Decoder(nn.Module):
         out = self.forward(z)
         return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
 
+    @property
+    def uses_data_statistics(self) -> bool:
+        """Whether ``init_from_data`` wants the training data's statistics before the first step."""
+        return False
+
+    def init_from_data(self, rgb_mean: torch.Tensor, bev_freq: torch.Tensor) -> bool:
+        """Start from the training data's statistics (see ``frame_statistics``) before the first
+        step; returns whether the decoder used them. Default: it does not."""
+        return False
+
     def config_dict(self) -> dict:
         return asdict(self.config)
+
+
+@torch.no_grad()
+def frame_statistics(windows, bev_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean RGB frame (NCAM, 3, H, W), frequency of each BEV class per cell (C, Hb, Wb)) over
+    the frames of ``windows``: dataset items with ``rgb`` (T, NCAM, 3, H, W) in [0, 1] and
+    ``bev`` (T, Hb, Wb) class ids."""
+    rgb_sum, counts, frames = None, None, 0
+    for item in windows:
+        rgb, bev = item["rgb"].double(), item["bev"].long()
+        hot = torch.stack([(bev == c).sum(0) for c in range(bev_classes)]).double()  # (C, Hb, Wb)
+        rgb_sum = rgb.sum(0) if rgb_sum is None else rgb_sum + rgb.sum(0)
+        counts = hot if counts is None else counts + hot
+        frames += rgb.shape[0]
+    if not frames:
+        raise ValueError("frame_statistics: no frames given")
+    return (rgb_sum / frames).float(), (counts / frames).float()
+
+
+def init_decoder_from_dataset(decoder: Decoder, dataset, windows: int = 64) -> bool:
+    """Before a fresh training's first step: hand ``decoder`` the frame statistics of up to
+    ``windows`` windows spread evenly over ``dataset`` if it asks for them (reads nothing
+    otherwise). Returns whether it used them."""
+    if not decoder.uses_data_statistics or len(dataset) == 0:
+        return False
+    n = min(windows, len(dataset))
+    picks = sorted({round(i * (len(dataset) - 1) / max(n - 1, 1)) for i in range(n)})
+    rgb_mean, bev_freq = frame_statistics((dataset[i] for i in picks), decoder.spec.bev_classes)
+    return decoder.init_from_data(rgb_mean, bev_freq)

@@ -251,13 +251,31 @@ def test_bench_decoders_runs_on_tiny(tiny_dataset, tiny_checkpoint):
     # the constant image: one frame for every frame, so it scores below the per-episode mean
     const = res["decoders"][bench.CONSTANT]["mean"]
     assert 0 < const["psnr_db"] <= ref["psnr_db"] + 1e-6 and const["temporal_consistency"] > 0
-    mean_rgb, majority = bench.training_mean_frame(tiny_dataset)
+    # the mean over every training drive, grouped by (scenario, appearance) and pooled exactly
+    sums = bench.training_frame_sums(tiny_dataset)
+    assert len(sums) == 2 and {scenario for scenario, _ in sums} == {"highway", "racetrack"}
+    mean_rgb, majority = bench.mean_frame(sums)
     assert mean_rgb.shape == (1, 32, 32, 3) and 0 <= mean_rgb.min() and mean_rgb.max() <= 1
     assert majority.shape == (32, 32)
+    from wmgen.studio.episodes import load_recorded
+
+    eps = [load_recorded(tiny_dataset, i) for i in (0, 1)]
+    pooled = np.concatenate([e.rgb for e in eps]).astype(np.float64) / 255.0
+    assert np.allclose(mean_rgb, pooled.mean(0), atol=1e-5)
+    # per drive, the group reference is that drive's own scenario + appearance mean: here each
+    # group is one drive, so it equals the per-episode mean over all its frames
+    group = res["decoders"][bench.GROUP]["episodes"]
+    assert [g["reference_group"] for g in group] == [[e.scenario, e.appearance] for e in eps]
+    consts = res["decoders"][bench.CONSTANT]["episodes"]
+    assert all(g["psnr_db"] > c["psnr_db"] for g, c in zip(group, consts))
     table = bench.markdown(res)
     assert (
-        table.count("\n| ") == 4 and "not met" in table
-    )  # header + 3 rows; a 2-step model misses them
+        table.count("\n| ") == 5 + 5 and "not met" in table
+    )  # two tables (header + 4 rows each); a 2-step model misses the targets
+    assert "RGB PSNR (dB) by appearance" in table
+    by_app = [ln for ln in table.splitlines() if ln.startswith(f"| {bench.CONSTANT} |")][-1]  # the second table's
+    apps = sorted({e.appearance for e in eps})
+    assert by_app.count(" (2) |") == len(apps) == 1  # both tiny drives are clear
 
 
 def test_decode_with_a_posthoc_diffusion_decoder(tiny_dataset, tiny_checkpoint, tmp_path, capsys):

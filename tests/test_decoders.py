@@ -152,3 +152,96 @@ def test_stylegan_without_equalized_lr_starts_the_same_and_learns_faster():
     assert moved[False] > 1.5 * moved[True]  # measured: 2.0x at this size
     # and the field round-trips through a checkpoint's config
     assert build_decoder("stylegan", SPEC, {**SMALL["stylegan"], "equalized_lr": False}).config.equalized_lr is False
+
+
+def test_stylegan_data_prior_starts_at_the_data_mean(tmp_path):
+    """data_prior: after init_from_data the decoder's output is the data's mean frame and its
+    BEV the per-cell majority class, whatever z; it saves and loads like any parameter, and
+    without the option init_from_data changes nothing."""
+    from wmgen.decoders.base import frame_statistics
+
+    g = torch.Generator().manual_seed(3)
+    layout = torch.randint(0, SPEC.bev_classes, (SPEC.bev_size, SPEC.bev_size), generator=g)
+
+    def bev(t):  # each cell shows its layout class in ~70 % of the frames, a random one otherwise
+        noise = torch.randint(0, SPEC.bev_classes, (t, SPEC.bev_size, SPEC.bev_size), generator=g)
+        return torch.where(torch.rand(t, SPEC.bev_size, SPEC.bev_size, generator=g) < 0.6, layout, noise)
+
+    windows = [
+        {"rgb": torch.rand(4, SPEC.num_cameras, 3, SPEC.image_height, SPEC.image_width, generator=g) ** 2,
+         "bev": bev(4)}
+        for _ in range(3)
+    ]
+    rgb_mean, bev_freq = frame_statistics(windows, SPEC.bev_classes)
+    frames = torch.cat([w["rgb"] for w in windows])
+    assert torch.allclose(rgb_mean, frames.mean(0), atol=1e-6)
+    assert torch.allclose(bev_freq.sum(0), torch.ones(SPEC.bev_size, SPEC.bev_size))
+
+    z, _, _ = _targets()
+    torch.manual_seed(0)
+    plain = build_decoder("stylegan", SPEC, SMALL["stylegan"])
+    before = {k: v.clone() for k, v in plain.state_dict().items()}
+    assert not plain.uses_data_statistics and plain.init_from_data(rgb_mean, bev_freq) is False
+    assert all(torch.equal(before[k], v) for k, v in plain.state_dict().items())
+    assert not any("prior" in k for k in before)  # old checkpoints keep loading
+
+    torch.manual_seed(0)
+    dec = build_decoder("stylegan", SPEC, {**SMALL["stylegan"], "data_prior": True, "skip": True})
+    assert dec.uses_data_statistics and dec.init_from_data(rgb_mean, bev_freq) is True
+    out = dec.decode(z)
+    err = {"with": float((out.rgb - rgb_mean).pow(2).mean()), "without": float((plain.decode(z).rgb - rgb_mean).pow(2).mean())}
+    assert err["with"] < 0.05 * err["without"], err  # measured: 1.4 %
+    assert float((out.bev == bev_freq.argmax(0)).float().mean()) > 0.95
+    # every supervised scale starts at the pooled mean, so the multi-scale loss starts low too
+    targets = (rgb_mean.expand(2, 3, *rgb_mean.shape), torch.randint(0, 5, (2, 3, 16, 16), generator=g))
+    assert dec.loss(z, *targets)[1]["rgb"] < 0.05 * plain.loss(z, *targets)[1]["rgb"]
+    path = save_decoder(dec, tmp_path / "dec")
+    again = load_decoder(path)
+    assert again.config.data_prior and torch.equal(again.decode(z).rgb, out.rgb)
+    with pytest.raises(ValueError, match="BEV frequencies"):
+        dec.init_from_data(rgb_mean, bev_freq[:, :8])
+
+
+def _mean_frame_errors(model, decoder, data):
+    """(decoder's RGB MSE, the data's mean frame's RGB MSE) on the posterior latents of ``data``."""
+    from torch.utils.data import default_collate
+
+    from wmgen.data.dataset import EpisodeWindowDataset
+
+    ds = EpisodeWindowDataset(data, window=4, stride=4)
+    batch = default_collate([ds[i] for i in range(len(ds))])
+    with torch.no_grad():
+        z = model.observe(model.encode(batch), batch["applied_action"], sample=False).latents
+    rgb = decoder.decode(z).rgb
+    return float((rgb - batch["rgb"]).pow(2).mean()), float((batch["rgb"].mean((0, 1)) - batch["rgb"]).pow(2).mean())
+
+
+def test_trainers_start_a_data_prior_decoder_at_the_mean_frame(tiny_checkpoint, tiny_dataset, tmp_path):
+    """Both trainers hand the decoder the data's statistics before the first step: after one
+    step a data_prior StyleGAN renders about the mean frame (post hoc and jointly), one without
+    it is far off."""
+    from wmgen.training.checkpoint import load_model
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.decoder_train import load_trained_decoder
+    from wmgen.training.loop import train
+
+    from wmgen.cli import main
+
+    model, _ = load_model(tiny_checkpoint)
+    errors = {}
+    for prior in (True, False):
+        out = tmp_path / f"posthoc-{prior}"
+        args = ["train-decoder", "--checkpoint", str(tiny_checkpoint), "--decoder", "stylegan", "--data",
+                str(tiny_dataset), "--out", str(out), "--steps", "1", "--batch-size", "1", "--quiet"]
+        assert main(args + (["--set", "data_prior=true"] if prior else [])) == 0
+        errors[prior] = _mean_frame_errors(model, load_trained_decoder(out, tiny_checkpoint), tiny_dataset)
+    (with_prior, constant), (without, _) = errors[True], errors[False]
+    assert with_prior < 1.5 * constant and without > 10 * constant, errors
+
+    run = tmp_path / "joint"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny", steps=1, batch_size=1, window=4,
+                      progress=False, model_overrides={"decoder_config.data_prior": True}))
+    joint, _ = load_model(run)
+    assert joint.decoder.config.data_prior
+    mse, constant = _mean_frame_errors(joint, joint.decoder, tiny_dataset)
+    assert mse < 1.5 * constant, (mse, constant)

@@ -190,6 +190,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
     """Train (or resume) a post-hoc decoder run; returns a summary."""
     from safetensors.torch import load_file
     from torch.utils.data import default_collate
+    from wmgen.decoders.base import init_decoder_from_dataset
     from wmgen.training.checkpoint import load_model, load_training_state, provenance
     from wmgen.training.loop import one_cycle
 
@@ -212,6 +213,8 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
     ckpt = pr.prepare_run(run, cfg, cfg.resume)
     torch.manual_seed(cfg.seed)
     decoder = _build(cfg, model).train()
+    if ckpt is None:
+        init_decoder_from_dataset(decoder, dataset)  # e.g. stylegan's data_prior; no-op otherwise
     params = dict(decoder.named_parameters())
     train_names = [n for n, p in params.items() if p.requires_grad and not n.startswith("vae.")]
     optimizer = torch.optim.AdamW([params[n] for n in train_names], lr=cfg.lr, weight_decay=0.0)

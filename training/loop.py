@@ -96,6 +96,7 @@ def build_model_config(cfg: TrainConfig, sensors):
 def train(cfg: TrainConfig) -> dict:
     """Train (or resume) a run; returns a summary with the final losses and timings."""
     from wmgen.data.dataset import EpisodeWindowDataset
+    from wmgen.decoders.base import init_decoder_from_dataset
     from wmgen.model.world_model import WorldModel
 
     cfg = cfg.resolved()
@@ -128,6 +129,8 @@ def train(cfg: TrainConfig) -> dict:
     sensors = dict(dataset.sensor_config)
     model_cfg = build_model_config(cfg, sensors)
     model = WorldModel(model_cfg).to(device)
+    if ckpt is None:  # e.g. stylegan's data_prior: start from the data's mean frame; no-op otherwise
+        init_decoder_from_dataset(model.decoder, dataset)
     decay, no_decay = [], []
     for n, p in model.named_parameters():
         if p.requires_grad:

@@ -34,6 +34,11 @@ class StyleGANConfig:
     # demodulation and with the unscaled affine and bias parameters).
     # True is the default so that checkpoints written before this field load unchanged.
     equalized_lr: bool = True
+    # A learned per-pixel output bias, set before the first step to the training data's mean frame
+    # (RGB) and log class frequency per cell (BEV), so the decoder starts at the best constant
+    # image and learns what varies (the bias-to-the-prior trick of classifier heads, per pixel).
+    # False is the default so that checkpoints written before this field load unchanged.
+    data_prior: bool = False
 
     def __post_init__(self) -> None:
         if self.mapping_layers < 1:

@@ -92,6 +92,8 @@ class SynthesisBranch(nn.Module):
             ModulatedConv2d(c, out_channels, 1, style_dim, demodulate=False, equalized_lr=cfg.equalized_lr)
             for c in chans
         )
+        # per-pixel output bias at the finest size, pooled for coarser heads (``data_prior``)
+        self.prior = nn.Parameter(torch.zeros(1, out_channels, height, width)) if cfg.data_prior else None
 
     def forward(self, w: torch.Tensor) -> list[torch.Tensor]:
         """w (N, style) → outputs at every scale, coarse to fine: [(N, out, h_i, w_i)]."""
@@ -105,6 +107,8 @@ class SynthesisBranch(nn.Module):
             if self.skip and outs:
                 y = y + F.interpolate(outs[-1], size=y.shape[-2:], mode="bilinear", align_corners=False)
             outs.append(y)
+        if self.prior is not None:  # added after the skip sums, so each scale counts it once
+            outs = [y + F.adaptive_avg_pool2d(self.prior, y.shape[-2:]) for y in outs]
         return outs
 
 
@@ -130,6 +134,31 @@ class StyleGANDecoder(Decoder):
                 f"stylegan.bev_class_weights has {len(weights)} entries for {spec.bev_classes} BEV classes"
             )
         self.register_buffer("bev_weights", torch.tensor(weights, dtype=torch.float32), persistent=False)
+
+    @property
+    def uses_data_statistics(self) -> bool:
+        return self.config.data_prior
+
+    @torch.no_grad()
+    def init_from_data(self, rgb_mean: torch.Tensor, bev_freq: torch.Tensor) -> bool:
+        """``data_prior``: the RGB bias becomes the mean frame and the BEV bias the log class
+        frequency per cell, minus the network's mean output at init, so the decoder's average
+        output starts at the data's."""
+        if not self.config.data_prior:
+            return False
+        s = self.spec
+        rgb_target = rgb_mean.reshape(1, 3 * s.num_cameras, s.image_height, s.image_width)
+        if tuple(bev_freq.shape) != (s.bev_classes, s.bev_size, s.bev_size):
+            raise ValueError(f"init_from_data: BEV frequencies {tuple(bev_freq.shape)} do not match the decoder's "
+                             f"{(s.bev_classes, s.bev_size, s.bev_size)}")
+        bev_target = bev_freq.clamp_min(1e-3).log()[None]
+        # the heads' output at init is not zero: measure it on styles of random latents
+        z = torch.randn(64, s.latent_dim, generator=torch.Generator().manual_seed(0))
+        w = self.mapping(z.to(self.rgb_branch.prior.device))
+        for branch, target in ((self.rgb_branch, rgb_target), (self.bev_branch, bev_target)):
+            branch.prior.zero_()
+            branch.prior.copy_(target.to(branch.prior) - branch(w)[-1].mean(0, keepdim=True))
+        return True
 
     def multiscale(self, z: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """z (B, T, L) → ([rgb (B·T, NCAM·3, h, w)], [bev logits (B·T, C, h, w)]) coarse to fine."""
