@@ -11,7 +11,11 @@ scores them (R²) on another (held-out drives):
 * ``vehicles_4x4`` — share of vehicle cells in each cell of a 4×4 grid over the BEV (mean R²
   over the grid cells that hold a vehicle in at least 1 % of the test frames);
 * ``road_4x4`` — share of drivable cells (road or lane marking) in the same grid (mean R²);
-* ``speed`` — the ego speed (an input of the encoder: a sanity check).
+* ``speed`` — the ego speed (an input of the encoder: a sanity check);
+* ``appearance_acc`` / ``scenario_acc`` — not R² but the share of held-out frames whose drive's
+  appearance (clear, overcast, ...) / scenario the argmax of a ridge one-hot probe names (test
+  frames of a class no training drive has are left out). The appearance sets the colour of most
+  pixels, so what a decoder can draw depends on it.
 
 Feature sets: ``s`` (posterior mean s_t), ``s+H`` (with H_{t-1}, what the policy reads), and
 ``pixels`` (the camera frame averaged down to 16×16×3, no model: how linearly the raw frame
@@ -36,6 +40,7 @@ from wmgen.training.checkpoint import load_model
 from wmgen.data.dataset import EpisodeWindowDataset
 from wmgen.fileio import atomic_write_json
 from wmgen.sim.config import BEV_CLASSES
+from wmgen.studio.episodes import recorded_drives
 
 VEHICLE, EGO = BEV_CLASSES.index("vehicle"), BEV_CLASSES.index("ego")
 DRIVABLE = (BEV_CLASSES.index("road"), BEV_CLASSES.index("lane_marking"))
@@ -70,7 +75,8 @@ def collect(model, dataset: EpisodeWindowDataset, windows: int, batch_size: int)
     """Posterior means, histories, small camera frames, BEVs and speeds of ``windows`` windows spread
     evenly over the dataset."""
     idx = np.linspace(0, len(dataset) - 1, min(windows, len(dataset))).round().astype(int)
-    out: dict[str, list] = {"s": [], "h": [], "pixels": [], "bev": [], "speed": []}
+    meta = {int(d["index"]): d for d in recorded_drives(dataset.root)}
+    out: dict[str, list] = {"s": [], "h": [], "pixels": [], "bev": [], "speed": [], "appearance": [], "scenario": []}
     for k in range(0, len(idx), batch_size):
         items = [dataset[int(i)] for i in idx[k:k + batch_size]]
         b = {key: torch.stack([it[key] for it in items]) for key in items[0]}
@@ -82,6 +88,8 @@ def collect(model, dataset: EpisodeWindowDataset, windows: int, batch_size: int)
         out["pixels"].append(torch.nn.functional.adaptive_avg_pool2d(rgb, 16).flatten(1).numpy())
         out["bev"].append(b["bev"].flatten(0, 1).numpy())
         out["speed"].append(b["speed"].flatten().numpy())
+        for key in ("appearance", "scenario"):  # the drive's label, for each of its frames
+            out[key].append(np.repeat([meta[int(d)][key] for d in b["drive_index"]], b["rgb"].shape[1]))
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
@@ -118,6 +126,21 @@ def probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: 
     return {"r2": scores, "lambda": best}
 
 
+def label_accuracy(x_train: np.ndarray, labels_train: np.ndarray, x_test: np.ndarray,
+                   labels_test: np.ndarray) -> float | None:
+    """Share of test rows whose label the argmax of a ridge one-hot probe names (rows with a label
+    absent from training left out); None with fewer than two training classes or no such row."""
+    classes = sorted(set(labels_train.tolist()))
+    keep = np.isin(labels_test, classes)
+    if len(classes) < 2 or not keep.any():
+        return None
+    onehot = (labels_train[:, None] == np.array(classes)[None]).astype(np.float64)
+    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    w = _ridge((x_train - mu) / sd, onehot, probe(x_train, onehot, x_train, onehot)["lambda"])
+    pred = np.array(classes)[_predict((x_test[keep] - mu) / sd, w).argmax(1)]
+    return float((pred == labels_test[keep]).mean())
+
+
 def run(checkpoint: str, train: EpisodeWindowDataset, test: EpisodeWindowDataset, windows: int,
         batch_size: int, include_pixels: bool) -> dict:
     model, meta = load_model(checkpoint)
@@ -139,6 +162,8 @@ def run(checkpoint: str, train: EpisodeWindowDataset, test: EpisodeWindowDataset
             p = probe(fa, ya[tname], fb, yb[tname])
             scores = p["r2"][present] if tname == "vehicles_4x4" else p["r2"]
             row[tname] = float(np.nanmean(scores)) if np.isfinite(scores).any() else None
+        for key in ("appearance", "scenario"):
+            row[f"{key}_acc"] = label_accuracy(fa, a[key], fb, b[key])
         result["probes"][fname] = row
     return result
 

@@ -364,3 +364,25 @@ def test_decode_with_a_posthoc_diffusion_decoder(tiny_dataset, tiny_checkpoint, 
     rc, _, err = _run(capsys, *base, "--decoder-checkpoint", dec, "--steps-diffusion", "2")
     assert rc == 0, err
     assert np.abs(read_video(rec["files"]["webm"]).astype(int) - first.astype(int)).max() <= 2
+
+
+@pytest.mark.parametrize("name", ["stylegan", "diffusion"])
+def test_shipped_posthoc_decoders_belong_to_the_shipped_world_model(name):
+    """checkpoints/small-wm-{stylegan,diffusion} load against checkpoints/small-wm (its sha256
+    is recorded in them) and decode its latents to the sensors' shapes."""
+    import torch
+
+    if name == "diffusion":
+        pytest.importorskip("diffusers", reason="the diffusion decoder needs diffusers (pip install 'wmgen[diffusion]')")
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    if not (root / f"small-wm-{name}" / "decoder.json").is_file():
+        pytest.skip(f"checkpoints/small-wm-{name} is not in this checkout")
+    from wmgen.training.checkpoint import load_model
+    from wmgen.training.decoder_train import load_trained_decoder
+
+    model, _ = load_model(root / "small-wm")
+    decoder = load_trained_decoder(root / f"small-wm-{name}", root / "small-wm")
+    assert decoder.name == name and decoder.spec.latent_dim == model.cfg.latent_dim
+    if name == "stylegan":
+        out = decoder.decode(torch.randn(1, 2, model.cfg.latent_dim, generator=torch.Generator().manual_seed(0)))
+        assert out.rgb.shape == (1, 2, 1, 3, 64, 64) and out.bev_logits.shape == (1, 2, 5, 64, 64)

@@ -85,6 +85,18 @@ def test_probe_latent_runs_on_the_tiny_checkpoint(tiny_checkpoint, tiny_dataset,
     (r,) = json.loads(out.read_text())["results"]
     assert set(r["probes"]) == {"s", "s+H", "pixels"} and r["test_frames"] == 48
     assert r["probes"]["s"]["speed"] is not None and r["probes"]["s"]["speed"] <= 1.0
+    # both tiny drives are clear: one appearance class, no appearance probe; two scenarios
+    assert r["probes"]["s"]["appearance_acc"] is None
+    assert 0.0 <= r["probes"]["pixels"]["scenario_acc"] <= 1.0
+    probe = _load("probe_latent")
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 5))
+    labels = np.where(x[:, 0] > 0, "dusk", "clear")  # one feature decides it: the probe finds it
+    assert probe.label_accuracy(x[:100], labels[:100], x[100:], labels[100:]) > 0.9
+    noise = rng.normal(size=(200, 5))
+    assert probe.label_accuracy(noise[:100], labels[:100], noise[100:], labels[100:]) < 0.75
+    other = np.array(["haze"] * 100)  # a class the probe never saw: nothing to score
+    assert probe.label_accuracy(x[:100], labels[:100], x[100:], other) is None
 
 
 def test_expert_lookahead(tmp_path):
