@@ -70,14 +70,9 @@ def training_frame_sums(data) -> dict[tuple[str, str], tuple[np.ndarray, np.ndar
     sums: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
     for d in recorded_drives(data):
         ep = load_recorded(data, int(d["index"]))
-        rgb, counts = _frame_stats(ep.rgb, ep.bev)
+        new = (*_frame_stats(ep.rgb, ep.bev), ep.frames)
         key = (ep.scenario, ep.appearance)
-        if key in sums:
-            r0, c0, n0 = sums[key]
-            rgb, counts, frames = r0 + rgb, c0 + counts, n0 + ep.frames
-        else:
-            frames = ep.frames
-        sums[key] = (rgb, counts, frames)
+        sums[key] = tuple(a + b for a, b in zip(sums[key], new)) if key in sums else new
     return sums
 
 
@@ -115,6 +110,7 @@ def bench(args: argparse.Namespace) -> dict:
     rows: dict[str, list[dict]] = {name: [] for name in decoders}
     sums = training_frame_sums(args.reference_data) if args.reference_data else None
     constant = mean_frame(sums) if sums else None
+    groups = {key: mean_frame(sums, [key]) for key in sums} if sums else {}
     for i in ids:
         ep = load_recorded(args.data, i)
         check_sensors(ep, meta.get("sensors"), f"checkpoint {meta['path']}")
@@ -149,8 +145,8 @@ def bench(args: argparse.Namespace) -> dict:
             # what a decoder that recognised only the scenario and the appearance would draw
             # (falls back to the whole set's mean for a combination no training drive has)
             key = (ep.scenario, ep.appearance)
-            row = _constant_row(ep, i, n, *(mean_frame(sums, [key]) if key in sums else constant))
-            row["reference_group"] = list(key) if key in sums else "all"
+            row = _constant_row(ep, i, n, *groups.get(key, constant))
+            row["reference_group"] = list(key) if key in groups else "all"
             rows.setdefault(GROUP, []).append(row)
     results = {}
     for name, per_episode in rows.items():

@@ -112,18 +112,25 @@ def r2(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
         return np.where(ss_tot > 1e-12, 1.0 - ss_res / ss_tot, np.nan)
 
 
-def probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> dict:
-    """Ridge probe: strength chosen on the last fifth of the training rows, refit on all of them."""
+def _fit(x_train: np.ndarray, y_train: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Standardised ridge fit, its strength chosen on the last fifth of the training rows, then
+    refit on all of them: (feature mean, feature std, weights, strength)."""
     mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
-    xt, xs = (x_train - mu) / sd, (x_test - mu) / sd
+    xt = (x_train - mu) / sd
     cut = int(0.8 * len(xt))
+
     def val(lam: float) -> float:
         s = r2(y_train[cut:], _predict(xt[cut:], _ridge(xt[:cut], y_train[:cut], lam)))
         return float(np.nanmean(s)) if np.isfinite(s).any() else -np.inf
 
     best = max(LAMBDAS, key=val)
-    scores = r2(y_test, _predict(xs, _ridge(xt, y_train, best)))
-    return {"r2": scores, "lambda": best}
+    return mu, sd, _ridge(xt, y_train, best), best
+
+
+def probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> dict:
+    """Ridge probe (``_fit``) scored by R² per target column on the test rows."""
+    mu, sd, w, best = _fit(x_train, y_train)
+    return {"r2": r2(y_test, _predict((x_test - mu) / sd, w)), "lambda": best}
 
 
 def label_accuracy(x_train: np.ndarray, labels_train: np.ndarray, x_test: np.ndarray,
@@ -135,8 +142,7 @@ def label_accuracy(x_train: np.ndarray, labels_train: np.ndarray, x_test: np.nda
     if len(classes) < 2 or not keep.any():
         return None
     onehot = (labels_train[:, None] == np.array(classes)[None]).astype(np.float64)
-    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
-    w = _ridge((x_train - mu) / sd, onehot, probe(x_train, onehot, x_train, onehot)["lambda"])
+    mu, sd, w, _ = _fit(x_train, onehot)
     pred = np.array(classes)[_predict((x_test[keep] - mu) / sd, w).argmax(1)]
     return float((pred == labels_test[keep]).mean())
 
