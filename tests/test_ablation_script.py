@@ -1,0 +1,72 @@
+"""benchmarks/ablation.sh: the study's ablation workflow (train a variant, drive it, compare it)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "ablation.sh"
+CONDITIONS = ["clean", "push", "heldout", "heldout-push", "intersection"]
+
+
+def ablation(*args: str, env_extra: dict | None = None) -> subprocess.CompletedProcess:
+    env = {"PATH": "/usr/bin:/bin", "WMGEN": f"{sys.executable} -m wmgen.cli", **(env_extra or {})}
+    return subprocess.run(["bash", str(SCRIPT), *args], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=300)
+
+
+def table_rows(stdout: str) -> dict[str, list[str]]:
+    rows = {}
+    for line in stdout.splitlines()[2:]:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_compare_pairs_the_committed_rows_per_condition():
+    # the session-7 RGB x30 pair, committed under benchmarks/results/ablations
+    proc = ablation("compare", "recon-rgb30-bc", "recon-rgb30-wm")
+    assert proc.returncode == 0, proc.stderr
+    rows = table_rows(proc.stdout)
+    assert list(rows) == CONDITIONS
+    score_bc, score_wm, diff, recovery = rows["push"]
+    assert score_bc.startswith("47.8") and score_wm.startswith("51.5")
+    assert diff.startswith("+3.7 [+0.3, +7.8]") and "of 24" in diff
+    assert recovery.startswith("+16.7")
+    assert rows["clean"][3] == "–"  # no pushes, no recovery
+
+
+def test_compare_reads_the_shipped_study_rows_and_pools_seeds():
+    single = table_rows(ablation("compare", "wm", "bc-seed1").stdout)
+    pooled = ablation("compare", "wm", "bc-seed1+bc-seed1")
+    assert pooled.returncode == 0, pooled.stderr
+    # pooling a row with itself averages each drive with itself: the same numbers
+    assert table_rows(pooled.stdout)["push"][2] == single["push"][2]
+    assert single["intersection"][0] == "not evaluated"  # bc-seed1 never drove the intersection
+
+
+def test_compare_names_the_missing_results_file_and_the_fix():
+    proc = ablation("compare", "wm", "no-such-run")
+    assert proc.returncode != 0
+    assert "benchmarks/results/ablations/no-such-run-clean.json" in proc.stderr
+    assert "ablation.sh eval CHECKPOINT no-such-run" in proc.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "dqn", "x"], "mode must be wm or bc"),
+    (["eval", "no/such/checkpoint", "x"], "no/such/checkpoint is not a checkpoint"),
+])
+def test_bad_arguments_get_a_clear_error(args, message):
+    proc = ablation(*args)
+    assert proc.returncode != 0 and message in proc.stderr
+
+
+def test_train_without_the_dataset_says_how_to_get_it(tmp_path):
+    proc = ablation("train", "wm", "x", env_extra={"DATA": str(tmp_path / "missing")})
+    assert proc.returncode != 0
+    assert "no dataset" in proc.stderr and "checkpoints/README.md" in proc.stderr
+    assert not (ROOT / "runs" / "ablations" / "x").exists()
