@@ -10,7 +10,9 @@ the posterior means over all its frames give the latents (the same latents for e
 decoder); each decoder decodes them and is scored against the real frames
 (``wmgen.studio.quality``): RGB PSNR (dB) and SSIM, BEV per-class IoU and mIoU,
 temporal consistency, and decode speed (frames/s, after one untimed warm-up call, with
-``--threads`` torch threads). A decoder-free reference row predicts every frame as the
+``--threads`` torch threads). The BEV mIoU is also given over the cells the camera sees
+(``wmgen.sim.camera.bev_cells_in_view``: about half the small BEV; the rest, behind, beside
+and outside the field of view, a decoder can only infer; ``benchmarks/bev_visibility.py``). A decoder-free reference row predicts every frame as the
 episode's mean real frame and per-pixel majority BEV class (it sees the real frames, so
 it is a bar to clear, not a model). With ``--reference-data DIR`` (the training drives) two more:
 every frame predicted as one constant image, the mean frame and per-pixel majority BEV class of
@@ -36,13 +38,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from wmgen.data.manifest import Manifest
 from wmgen.fileio import atomic_write_json, atomic_write_text
-from wmgen.sim.config import BEV_CLASSES
+from wmgen.sim.camera import bev_cells_in_view
+from wmgen.sim.config import BEV_CLASSES, SensorConfig
 from wmgen.studio.decode import parse_episode_ids
 from wmgen.studio.decoding import decode_latents, resolve_decoder
 from wmgen.studio.episodes import check_model_shapes, check_sensors, load_recorded, recorded_drives
 from wmgen.studio.imagine import warm_up
-from wmgen.studio.quality import mean_metrics, reconstruction_metrics
+from wmgen.studio.quality import bev_iou, mean_metrics, reconstruction_metrics
 
 BASELINE = "reference: episode-mean frame (no model)"
 CONSTANT = "reference: training-set mean frame (no model)"
@@ -84,12 +88,21 @@ def mean_frame(sums: dict, keys=None) -> tuple[np.ndarray, np.ndarray]:
     return (sum(r for r, _, _ in picked) / frames).astype(np.float32), sum(c for _, c, _ in picked).argmax(0)
 
 
-def _constant_row(ep, drive: int, n: int, rgb: np.ndarray, bev: np.ndarray) -> dict:
-    """Metrics of predicting each of ``ep``'s first n frames as the one image ``rgb`` / ``bev``."""
-    m = reconstruction_metrics(ep.rgb[:n], np.broadcast_to(rgb, ep.rgb[:n].shape), ep.bev[:n],
-                               np.broadcast_to(bev, ep.bev[:n].shape), BEV_CLASSES)
-    m.update(decode_fps=None, drive=drive, scenario=ep.scenario, appearance=ep.appearance)
+def _in_view(m: dict, real_bev: np.ndarray, decoded_bev: np.ndarray, view: np.ndarray) -> dict:
+    """Add ``bev_miou_in_view`` / ``bev_iou_in_view``: BEV mIoU and per-class IoU over the cells
+    the camera sees (``view``, (Hb, Wb))."""
+    iou = bev_iou(decoded_bev[:, view], real_bev[:, view], BEV_CLASSES)
+    m["bev_miou_in_view"], m["bev_iou_in_view"] = iou["miou"], iou["per_class"]
     return m
+
+
+def _constant_row(ep, drive: int, n: int, rgb: np.ndarray, bev: np.ndarray, view: np.ndarray) -> dict:
+    """Metrics of predicting each of ``ep``'s first n frames as the one image ``rgb`` / ``bev``."""
+    decoded_bev = np.broadcast_to(bev, ep.bev[:n].shape)
+    m = reconstruction_metrics(ep.rgb[:n], np.broadcast_to(rgb, ep.rgb[:n].shape), ep.bev[:n],
+                               decoded_bev, BEV_CLASSES)
+    m.update(decode_fps=None, drive=drive, scenario=ep.scenario, appearance=ep.appearance)
+    return _in_view(m, ep.bev[:n], decoded_bev, view)
 
 
 def bench(args: argparse.Namespace) -> dict:
@@ -111,6 +124,9 @@ def bench(args: argparse.Namespace) -> dict:
     sums = training_frame_sums(args.reference_data) if args.reference_data else None
     constant = mean_frame(sums) if sums else None
     groups = {key: mean_frame(sums, [key]) for key in sums} if sums else {}
+    # the BEV cells the camera sees: the rest (behind, beside, outside the field of view) a
+    # decoder can only infer (benchmarks/bev_visibility.py)
+    view = bev_cells_in_view(SensorConfig.from_dict(Manifest.load(args.data).sensor_config))
     for i in ids:
         ep = load_recorded(args.data, i)
         check_sensors(ep, meta.get("sensors"), f"checkpoint {meta['path']}")
@@ -124,6 +140,7 @@ def bench(args: argparse.Namespace) -> dict:
             )
             rgb = out.rgb[0].permute(0, 1, 3, 4, 2).numpy()  # (n, NCAM, H, W, 3)
             m = reconstruction_metrics(ep.rgb[:n], rgb, ep.bev[:n], out.bev[0].numpy(), BEV_CLASSES)
+            _in_view(m, ep.bev[:n], out.bev[0].numpy(), view)
             m.update(
                 decode_fps=n / seconds, drive=i, scenario=ep.scenario, appearance=ep.appearance
             )
@@ -136,21 +153,23 @@ def bench(args: argparse.Namespace) -> dict:
         # a decoder-free reference: every frame predicted as the episode's mean real frame and
         # per-pixel majority BEV class; a decoder near it has learned little beyond the average
         rgb_sum, counts = _frame_stats(ep.rgb[:n], ep.bev[:n])
-        rows.setdefault(BASELINE, []).append(_constant_row(ep, i, n, (rgb_sum / n).astype(np.float32), counts.argmax(0)))
+        rows.setdefault(BASELINE, []).append(_constant_row(ep, i, n, (rgb_sum / n).astype(np.float32), counts.argmax(0), view))
         if constant is not None:
             if constant[0].shape != ep.rgb.shape[1:] or constant[1].shape != ep.bev.shape[1:]:
                 raise SystemExit(f"--reference-data {args.reference_data}: its frames {constant[0].shape} / BEV "
                                  f"{constant[1].shape} differ from {args.data}'s; give drives of the same sensors")
-            rows.setdefault(CONSTANT, []).append(_constant_row(ep, i, n, *constant))
+            rows.setdefault(CONSTANT, []).append(_constant_row(ep, i, n, *constant, view))
             # what a decoder that recognised only the scenario and the appearance would draw
             # (falls back to the whole set's mean for a combination no training drive has)
             key = (ep.scenario, ep.appearance)
-            row = _constant_row(ep, i, n, *groups.get(key, constant))
+            row = _constant_row(ep, i, n, *groups.get(key, constant), view)
             row["reference_group"] = list(key) if key in groups else "all"
             rows.setdefault(GROUP, []).append(row)
     results = {}
     for name, per_episode in rows.items():
         mean = mean_metrics(per_episode)
+        in_view = [e["bev_miou_in_view"] for e in per_episode if e["bev_miou_in_view"] is not None]
+        mean["bev_miou_in_view"] = float(np.mean(in_view)) if in_view else None
         results[name] = {"mean": mean, "episodes": per_episode}
         if name == "stylegan":
             results[name]["targets"] = {
@@ -179,10 +198,10 @@ def markdown(res: dict) -> str:
             f"checkpoint `{res['checkpoint']}`, {res['torch_threads']} torch thread(s)."
         ),
         "",
-        "| decoder | frames | RGB PSNR (dB) | RGB SSIM | BEV mIoU | "
+        "| decoder | frames | RGB PSNR (dB) | RGB SSIM | BEV mIoU | BEV mIoU in view | "
         + " | ".join(f"IoU {c}" for c in BEV_CLASSES)
         + " | temporal consistency | decode fps |",
-        "|---" * (7 + len(BEV_CLASSES)) + "|",
+        "|---" * (8 + len(BEV_CLASSES)) + "|",
     ]
 
     def f(v, fmt):
@@ -193,7 +212,7 @@ def markdown(res: dict) -> str:
         ious = " | ".join(f(m["bev_iou"].get(c), ".3f") for c in BEV_CLASSES)
         lines.append(
             f"| {name} | {m['frames']} | {f(m['psnr_db'], '.2f')} | {f(m['ssim'], '.3f')} | "
-            f"{f(m['bev_miou'], '.3f')} | {ious} | {f(m['temporal_consistency'], '.4f')} | "
+            f"{f(m['bev_miou'], '.3f')} | {f(m.get('bev_miou_in_view'), '.3f')} | {ious} | {f(m['temporal_consistency'], '.4f')} | "
             f"{f(m['decode_fps'], '.0f')} |"
         )
     # the appearance sets the colour of most pixels: PSNR per appearance shows which ones a

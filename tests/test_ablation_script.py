@@ -16,7 +16,7 @@ CONDITIONS = ["clean", "push", "heldout", "heldout-push", "intersection"]
 def ablation(*args: str, env_extra: dict | None = None) -> subprocess.CompletedProcess:
     env = {"PATH": "/usr/bin:/bin", "WMGEN": f"{sys.executable} -m wmgen.cli", **(env_extra or {})}
     return subprocess.run(["bash", str(SCRIPT), *args], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=300)
+                          cwd=ROOT, timeout=300, check=False)
 
 
 def table_rows(stdout: str) -> dict[str, list[str]]:

@@ -10,7 +10,7 @@ import pytest
 
 from _sensor_scenes import scene, straight_road
 from wmgen.sim.appearance import APPEARANCES, HELDOUT_APPEARANCES, TRAIN_APPEARANCES, get_appearance
-from wmgen.sim.camera import project_points, vehicle_colors
+from wmgen.sim.camera import bev_cells_in_view, project_points, vehicle_colors
 from wmgen.sim.config import SENSOR_PRESETS, CameraConfig, SensorConfig
 from wmgen.sim.sensors import SensorSuite
 from wmgen.sim.state import RoadGeometry
@@ -159,3 +159,26 @@ def test_small_far_sees_the_car_the_expert_brakes_for():
         assert (with_car["bev"] == 3).any() == far_sighted, name
     far = SENSOR_PRESETS["small-far"]
     assert far.bev.ego_row * far.bev.extent_m >= 60.0 and len(far.cameras) == 2
+
+
+def test_bev_cells_in_view_are_the_ones_the_camera_draws():
+    # small: 64 px BEV at 0.5 m/px, ego at row 48; a car is in the camera image exactly when
+    # bev_cells_in_view marks its cell (the renderer, not the mask, decides what is drawn)
+    sensors = SENSOR_PRESETS["small"]
+    ground = bev_cells_in_view(sensors)
+    roof = bev_cells_in_view(sensors, 1.5)
+    assert ground.shape == (64, 64) and 0.3 < ground.mean() < 0.7
+    suite = SensorSuite(sensors)
+    empty = suite.render(scene(), FLAT, np.random.default_rng(0))["rgb"].astype(int)
+    for x, y in [(15.0, 0.0), (10.0, 8.0), (20.0, -12.0), (0.0, 6.0), (-6.0, 0.0), (5.0, 12.0)]:
+        row, col = (int(v) for v in np.floor(sensors.bev.ego_to_pixel(np.array([x, y]))[::-1]))
+        car = scene(vehicles_ego=[(x, y, 0.0, 1.0, 1.0)], ids=[ids_with(0)])
+        drawn = (np.abs(suite.render(car, FLAT, np.random.default_rng(0))["rgb"].astype(int) - empty) > 30).any()
+        assert drawn == roof[row, col], (x, y)
+        if not drawn:
+            assert not ground[row, col], (x, y)
+    # ahead is in view, beside and behind the ego are not; a second camera looking back adds behind
+    assert ground[10, 32] and not ground[48, 5] and not ground[60, 32]
+    back = replace(sensors, cameras=(*sensors.cameras, CameraConfig(name="back", rotation_deg=(0.0, 8.0, 180.0),
+                                                                      position=(-0.5, 0.0, 1.6))))
+    assert bev_cells_in_view(back)[60, 32] and (bev_cells_in_view(back) >= ground).all()

@@ -248,6 +248,9 @@ def test_bench_decoders_runs_on_tiny(tiny_dataset, tiny_checkpoint):
     assert sg["targets"]["psnr_db"]["target"] == 25.0 and sg["mean"]["decode_fps"] > 0
     ref = res["decoders"][bench.BASELINE]["mean"]
     assert 0 < ref["psnr_db"] < 100 and 0 < ref["bev_miou"] <= 1
+    # every row is also scored on the BEV cells the camera sees
+    assert all(0 < r["mean"]["bev_miou_in_view"] <= 1 for r in res["decoders"].values())
+    assert "BEV mIoU in view" in bench.markdown(res)
     # the constant image: one frame for every frame, so it scores below the per-episode mean
     const = res["decoders"][bench.CONSTANT]["mean"]
     assert 0 < const["psnr_db"] <= ref["psnr_db"] + 1e-6 and const["temporal_consistency"] > 0

@@ -114,3 +114,27 @@ def test_expert_lookahead(tmp_path):
     res = json.loads(out.read_text())
     tiny = res["presets"]["tiny"]
     assert tiny["scenarios"]["highway"]["frames"] == 5 and tiny["bev_reach_ahead_m"] > 0
+
+
+def test_bev_visibility_oracles(tiny_dataset, tmp_path):
+    vis = _load("bev_visibility")
+    out = tmp_path / "vis"
+    assert vis.main(["--data", str(tiny_dataset), "--out", str(out)]) == 0
+    r = json.loads(out.with_suffix(".json").read_text())
+    assert r["drives"] == 2 and r["frames"] == 60 and 0.2 < r["cells_in_view"] < 0.8
+    assert "sees_now" in out.with_suffix(".md").read_text()
+    # the oracle that knows the road everywhere is perfect on the static classes; the carless
+    # one draws no vehicle; neither can beat perfect
+    road = r["oracles"]["road_everywhere_cars_in_view"]["bev_iou"]
+    assert road["off_road"] == road["lane_marking"] == road["ego"] == 1.0
+    assert r["oracles"]["no_cars"]["bev_iou"]["vehicle"] in (0.0, None)
+    assert all(0 < o["bev_miou"] <= 1 for o in r["oracles"].values())
+    # on hand-made frames: a car in view survives, one beside the ego does not
+    ground = np.zeros((4, 4), bool)
+    ground[:2] = True
+    bev = np.zeros((1, 4, 4), np.uint8)
+    bev[0, 0, 1] = bev[0, 3, 0] = vis.VEHICLE
+    preds = vis.oracles(bev, ground, ground, np.zeros((4, 4), np.uint8))
+    assert preds["road_everywhere_cars_in_view"][0, 0, 1] == vis.VEHICLE
+    assert preds["road_everywhere_cars_in_view"][0, 3, 0] == vis.ROAD
+    assert preds["sees_now"][0, 3, 0] == 0 and (preds["no_cars"] != vis.VEHICLE).all()

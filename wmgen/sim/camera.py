@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from wmgen.sim.appearance import Appearance
-from wmgen.sim.config import CameraConfig
+from wmgen.sim.config import CameraConfig, SensorConfig
 from wmgen.sim.geometry import GroundRaster
 from wmgen.sim.state import SceneState
 
@@ -45,6 +45,25 @@ def project_points(camera: CameraConfig, points_ego: np.ndarray) -> tuple[np.nda
         pix = uvw[:, :2] / uvw[:, 2:3]
     pix[depth <= 0] = np.nan
     return pix, depth
+
+
+def bev_cells_in_view(sensors: SensorConfig, height_m: float = 0.0) -> np.ndarray:
+    """(size, size) bool over ``sensors``' BEV raster: the cells whose centre, ``height_m`` above
+    the ground, projects inside the image of at least one camera (in front of it). Occlusion is
+    not modelled. ``benchmarks/bev_visibility.py`` bounds a camera-only decoder's BEV with it."""
+    bev = sensors.bev
+    rows, cols = np.meshgrid(np.arange(bev.size) + 0.5, np.arange(bev.size) + 0.5, indexing="ij")
+    # the inverse of BEVConfig.ego_to_pixel: col = size/2 - y/res, row = ego_row*size - x/res
+    x = (bev.ego_row * bev.size - rows) * bev.resolution
+    y = (bev.size / 2.0 - cols) * bev.resolution
+    pts = np.stack([x, y, np.full_like(x, height_m)], axis=-1).reshape(-1, 3)
+    seen = np.zeros(len(pts), bool)
+    for cam in sensors.cameras:
+        pix, depth = project_points(cam, pts)
+        with np.errstate(invalid="ignore"):
+            seen |= (depth > 0) & (pix[:, 0] >= 0) & (pix[:, 0] < cam.width) & (pix[:, 1] >= 0) \
+                & (pix[:, 1] < cam.height)
+    return seen.reshape(bev.size, bev.size)
 
 
 def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
