@@ -17,9 +17,16 @@ scores them (R²) on another (held-out drives):
   frames of a class no training drive has are left out). The appearance sets the colour of most
   pixels, so what a decoder can draw depends on it.
 
+* ``vehicles_4x4_in_view`` — ``vehicles_4x4`` over only the grid cells that the camera sees
+  for the most part (``wmgen.sim.camera.bev_cells_in_view``): the cells beside and behind the
+  ego hold cars that no camera frame shows, so their R² says nothing about the representation.
+
 Feature sets: ``s`` (posterior mean s_t), ``s+H`` (with H_{t-1}, what the policy reads), and
 ``pixels`` (the camera frame averaged down to 16×16×3, no model: how linearly the raw frame
 gives the answer). The ridge strength is chosen per probe on a split of the training windows.
+With ``--mlp`` every feature set is also probed by a small MLP (two hidden layers of 256,
+early-stopped on the last fifth of the training rows; rows ``s (mlp)`` ...), so that an R²
+near 0 cannot be a linear probe's blind spot; ``pixels`` is then the camera frame at 32×32×3.
 
     python benchmarks/probe_latent.py --train data/small256 --test data/heldout-small \\
         checkpoints/small-bc checkpoints/small-wm
@@ -39,7 +46,8 @@ from wmgen.training.checkpoint import load_model
 
 from wmgen.data.dataset import EpisodeWindowDataset
 from wmgen.fileio import atomic_write_json
-from wmgen.sim.config import BEV_CLASSES
+from wmgen.sim.camera import bev_cells_in_view
+from wmgen.sim.config import BEV_CLASSES, SensorConfig
 from wmgen.studio.episodes import recorded_drives
 
 VEHICLE, EGO = BEV_CLASSES.index("vehicle"), BEV_CLASSES.index("ego")
@@ -76,7 +84,8 @@ def collect(model, dataset: EpisodeWindowDataset, windows: int, batch_size: int)
     evenly over the dataset."""
     idx = np.linspace(0, len(dataset) - 1, min(windows, len(dataset))).round().astype(int)
     meta = {int(d["index"]): d for d in recorded_drives(dataset.root)}
-    out: dict[str, list] = {"s": [], "h": [], "pixels": [], "bev": [], "speed": [], "appearance": [], "scenario": []}
+    out: dict[str, list] = {"s": [], "h": [], "pixels": [], "pixels32": [], "bev": [], "speed": [], "appearance": [],
+                            "scenario": []}
     for k in range(0, len(idx), batch_size):
         items = [dataset[int(i)] for i in idx[k:k + batch_size]]
         b = {key: torch.stack([it[key] for it in items]) for key in items[0]}
@@ -86,6 +95,7 @@ def collect(model, dataset: EpisodeWindowDataset, windows: int, batch_size: int)
         out["h"].append(r.histories.flatten(0, 1).numpy())
         rgb = b["rgb"][:, :, 0].flatten(0, 1)  # first camera (B*T, 3, H, W)
         out["pixels"].append(torch.nn.functional.adaptive_avg_pool2d(rgb, 16).flatten(1).numpy())
+        out["pixels32"].append(torch.nn.functional.adaptive_avg_pool2d(rgb, 32).flatten(1).numpy())
         out["bev"].append(b["bev"].flatten(0, 1).numpy())
         out["speed"].append(b["speed"].flatten().numpy())
         for key in ("appearance", "scenario"):  # the drive's label, for each of its frames
@@ -133,6 +143,51 @@ def probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: 
     return {"r2": r2(y_test, _predict((x_test - mu) / sd, w)), "lambda": best}
 
 
+def mlp_probe(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
+              hidden: int = 256, epochs: int = 400, seed: int = 0) -> dict:
+    """A two-hidden-layer MLP on standardised features and targets (Adam, weight decay 1e-4,
+    full batch), trained on the first four fifths of the training rows and kept at the epoch
+    with the best R² on the last fifth; scored by R² per target column on the test rows."""
+    g = torch.Generator().manual_seed(seed)
+    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    ymu, ysd = y_train.mean(0), y_train.std(0) + 1e-9
+    xt, xv = (torch.tensor((a - mu) / sd, dtype=torch.float32) for a in (x_train, x_test))
+    yt = torch.tensor((y_train - ymu) / ysd, dtype=torch.float32)
+    cut = int(0.8 * len(xt))
+    net = torch.nn.Sequential(torch.nn.Linear(xt.shape[1], hidden), torch.nn.GELU(),
+                              torch.nn.Linear(hidden, hidden), torch.nn.GELU(), torch.nn.Linear(hidden, yt.shape[1]))
+    with torch.no_grad():
+        for layer in net:
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.copy_(torch.randn(layer.weight.shape, generator=g) / layer.weight.shape[1] ** 0.5)
+                layer.bias.zero_()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    best, best_state = -np.inf, None
+    for epoch in range(epochs):
+        opt.zero_grad()
+        torch.nn.functional.mse_loss(net(xt[:cut]), yt[:cut]).backward()
+        opt.step()
+        if epoch % 10 == 9:
+            with torch.no_grad():
+                score = r2(y_train[cut:], net(xt[cut:]).numpy() * ysd + ymu)
+            score = float(np.nanmean(score)) if np.isfinite(score).any() else -np.inf
+            if score > best:
+                best, best_state = score, {k: v.clone() for k, v in net.state_dict().items()}
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    with torch.no_grad():
+        pred = net(xv).numpy() * ysd + ymu
+    return {"r2": r2(y_test, pred), "val_r2": best}
+
+
+def grid_in_view(sensors: dict, grid: int = GRID, share: float = 0.5) -> np.ndarray:
+    """(grid*grid,) bool: the probe grid's cells of which at least ``share`` of the BEV cells are
+    in the camera's view (in the order of ``scene_targets``' grid columns)."""
+    view = bev_cells_in_view(SensorConfig.from_dict(sensors))
+    h, w = view.shape
+    return (view.reshape(grid, h // grid, grid, w // grid).mean((1, 3)) >= share).reshape(-1)
+
+
 def label_accuracy(x_train: np.ndarray, labels_train: np.ndarray, x_test: np.ndarray,
                    labels_test: np.ndarray) -> float | None:
     """Share of test rows whose label the argmax of a ridge one-hot probe names (rows with a label
@@ -148,10 +203,11 @@ def label_accuracy(x_train: np.ndarray, labels_train: np.ndarray, x_test: np.nda
 
 
 def run(checkpoint: str, train: EpisodeWindowDataset, test: EpisodeWindowDataset, windows: int,
-        batch_size: int, include_pixels: bool) -> dict:
+        batch_size: int, include_pixels: bool, mlp: bool = False) -> dict:
     model, meta = load_model(checkpoint)
     model.eval()
     sensors = meta["sensors"]["bev"]
+    in_view = grid_in_view(meta["sensors"])
     a, b = collect(model, train, windows, batch_size), collect(model, test, windows, batch_size)
     ya = scene_targets(a["bev"], a["speed"], sensors["resolution"], sensors["ego_row"])
     yb = scene_targets(b["bev"], b["speed"], sensors["resolution"], sensors["ego_row"])
@@ -159,17 +215,30 @@ def run(checkpoint: str, train: EpisodeWindowDataset, test: EpisodeWindowDataset
     features = {"s": (a["s"], b["s"]), "s+H": (np.concatenate([a["s"], a["h"]], 1), np.concatenate([b["s"], b["h"]], 1))}
     if include_pixels:
         features["pixels"] = (a["pixels"], b["pixels"])
+    if mlp:
+        pix = "pixels32" if include_pixels else None
+        features.update({f"{k} (mlp)": v for k, v in features.items() if k != "pixels"})
+        if pix:
+            features["pixels (mlp)"] = (a[pix], b[pix])
     result = {"checkpoint": checkpoint, "mode": meta["config"]["mode"], "train_frames": len(a["s"]),
               "test_frames": len(b["s"]), "lead_within_15m_share": float(yb["lead_within_15m"].mean()),
               "probes": {}}
+    def mean(scores: np.ndarray) -> float | None:
+        return float(np.nanmean(scores)) if np.isfinite(scores).any() else None
+
     for fname, (fa, fb) in features.items():
+        nonlinear = fname.endswith("(mlp)")
         row = {}
         for tname in ya:
-            p = probe(fa, ya[tname], fb, yb[tname])
-            scores = p["r2"][present] if tname == "vehicles_4x4" else p["r2"]
-            row[tname] = float(np.nanmean(scores)) if np.isfinite(scores).any() else None
-        for key in ("appearance", "scenario"):
-            row[f"{key}_acc"] = label_accuracy(fa, a[key], fb, b[key])
+            p = (mlp_probe if nonlinear else probe)(fa, ya[tname], fb, yb[tname])
+            if tname == "vehicles_4x4":
+                row[tname] = mean(p["r2"][present])
+                row["vehicles_4x4_in_view"] = mean(p["r2"][present & in_view])
+            else:
+                row[tname] = mean(p["r2"])
+        if not nonlinear:
+            for key in ("appearance", "scenario"):
+                row[f"{key}_acc"] = label_accuracy(fa, a[key], fb, b[key])
         result["probes"][fname] = row
     return result
 
@@ -187,19 +256,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--test", required=True, help="dataset the probes are scored on (held-out drives)")
     p.add_argument("--windows", type=int, default=96, help="12-frame windows taken from each dataset")
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--mlp", action="store_true", help="also probe every feature set with a small MLP")
     p.add_argument("--out", default="benchmarks/results/latent_probes.json")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     train = EpisodeWindowDataset(args.train, window=12)
     test = EpisodeWindowDataset(args.test, window=12)
-    results = [run(c, train, test, args.windows, args.batch_size, include_pixels=(i == 0))
+    results = [run(c, train, test, args.windows, args.batch_size, include_pixels=(i == 0), mlp=args.mlp)
                for i, c in enumerate(args.checkpoints)]
     names = list(results[0]["probes"]["s"])
-    print("held-out R² of linear probes (" + ", ".join(names) + ")")
+    print("held-out R² of the probes, linear unless marked (mlp); accuracy for *_acc (" + ", ".join(names) + ")")
     for r in results:
         for fname, row in r["probes"].items():
-            cells = "  ".join(f"{row[t]:6.3f}" if row[t] is not None else "     –" for t in names)
-            print(f"  {_name(r['checkpoint']):40s} {fname:7s} {cells}")
+            cells = "  ".join(f"{row[t]:6.3f}" if row.get(t) is not None else "     –" for t in names)
+            print(f"  {_name(r['checkpoint']):40s} {fname:13s} {cells}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, {"train": args.train, "test": args.test, "results": results})
     print(f"wrote {args.out}")

@@ -138,3 +138,22 @@ def test_bev_visibility_oracles(tiny_dataset, tmp_path):
     assert preds["road_everywhere_cars_in_view"][0, 0, 1] == vis.VEHICLE
     assert preds["road_everywhere_cars_in_view"][0, 3, 0] == vis.ROAD
     assert preds["sees_now"][0, 3, 0] == 0 and (preds["no_cars"] != vis.VEHICLE).all()
+
+
+def test_probe_latent_mlp_finds_what_a_linear_probe_cannot(tiny_checkpoint, tiny_dataset, tmp_path):
+    probe = _load("probe_latent")
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(600, 4))
+    y = (x[:, :1] * x[:, 1:2]) + 0.05 * rng.normal(size=(600, 1))  # a product: no linear signal
+    assert probe.probe(x[:400], y[:400], x[400:], y[400:])["r2"][0] < 0.1
+    assert probe.mlp_probe(x[:400], y[:400], x[400:], y[400:])["r2"][0] > 0.6
+    # the grid cells in view: ahead, not behind the ego
+    from wmgen.sim.config import SENSOR_PRESETS
+    grid = probe.grid_in_view(SENSOR_PRESETS["small"].to_dict()).reshape(4, 4)
+    assert grid[0].all() and not grid[3].any()
+    out = tmp_path / "probes.json"
+    assert probe.main([str(tiny_checkpoint), "--train", str(tiny_dataset), "--test", str(tiny_dataset),
+                       "--windows", "4", "--mlp", "--out", str(out)]) == 0
+    (r,) = json.loads(out.read_text())["results"]
+    assert set(r["probes"]) == {"s", "s+H", "pixels", "s (mlp)", "s+H (mlp)", "pixels (mlp)"}
+    assert "vehicles_4x4_in_view" in r["probes"]["s (mlp)"] and "appearance_acc" not in r["probes"]["s (mlp)"]
