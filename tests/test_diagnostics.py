@@ -157,3 +157,16 @@ def test_probe_latent_mlp_finds_what_a_linear_probe_cannot(tiny_checkpoint, tiny
     (r,) = json.loads(out.read_text())["results"]
     assert set(r["probes"]) == {"s", "s+H", "pixels", "s (mlp)", "s+H (mlp)", "pixels (mlp)"}
     assert "vehicles_4x4_in_view" in r["probes"]["s (mlp)"] and "appearance_acc" not in r["probes"]["s (mlp)"]
+
+
+def test_camera_to_bev_trains_and_scores(tiny_dataset, tmp_path):
+    c2b = _load("camera_to_bev")
+    out = tmp_path / "c2b"
+    assert c2b.main(["--train", str(tiny_dataset), "--test", str(tiny_dataset), "--steps", "30",
+                     "--batch-size", "8", "--stride", "1", "--out", str(out)]) == 0
+    r = json.loads(out.with_suffix(".json").read_text())
+    assert r["train_frames"] == r["test_frames"] == 60 and r["log"][-1]["step"] == 30
+    m = r["test_metrics"]
+    assert 0 < m["bev_miou"] <= 1 and 0 <= m["bev_miou_in_view"] <= 1 and m["frames"] == 60
+    assert math.isfinite(r["log"][-1]["loss"]) and r["parameters"] > 0
+    assert "IoU vehicle in view" in out.with_suffix(".md").read_text()
