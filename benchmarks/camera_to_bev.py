@@ -10,7 +10,8 @@ decoders (per-class IoU per drive, mean over drives; also over the cells the cam
 Network: four stride-2 convolutions (64 -> 4 px, 128 channels), a learned linear map from the 16
 image positions to the 8×8 BEV positions per channel (the view transform; the camera is fixed on
 the car), three upsampling convolutions to the 64×64 BEV. Loss: cross-entropy, each class weighted
-by the inverse square root of its frequency. Adam, batch 32, one thread.
+by its frequency to the power -P (``--weight-power``, default 0.5: the inverse square root).
+Adam, batch 32, one thread.
 
     python benchmarks/camera_to_bev.py --train data/small256 --test out/heldout16 --steps 1500
 
@@ -97,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--stride", type=int, default=4, help="take every N-th training frame (default 4)")
+    ap.add_argument("--weight-power", type=float, default=0.5,
+                    help="class weight = frequency ** -P, normalised to mean 1 (default 0.5)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmarks/results/camera_to_bev", help="output path without suffix")
@@ -114,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     test_rgb, test_bev, test_counts = load_frames(Path(args.test), 1)
     view = bev_cells_in_view(sensors)
     freq = np.bincount(bev.ravel(), minlength=len(BEV_CLASSES)) / bev.size
-    weight = torch.tensor(1.0 / np.sqrt(np.maximum(freq, 1e-6)), dtype=torch.float32)
+    weight = torch.tensor(np.maximum(freq, 1e-6) ** -args.weight_power, dtype=torch.float32)
     weight = weight / weight.mean()
 
     net = CameraToBEV(rgb.shape[-1], bev.shape[-1], len(BEV_CLASSES))
@@ -138,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "train": args.train, "test": args.test, "train_frames": len(rgb), "test_frames": len(test_rgb),
         "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
-        "threads": args.threads, "train_seconds": seconds, "class_weights": weight.tolist(),
+        "threads": args.threads, "train_seconds": seconds, "weight_power": args.weight_power,
+        "class_weights": weight.tolist(),
         "parameters": sum(p.numel() for p in net.parameters()), "log": log,
         "test_metrics": evaluate(net, test_rgb, test_bev, test_counts, view),
     }
@@ -159,7 +163,8 @@ def to_markdown(r: dict) -> str:
     return "\n".join([
         (f"Camera frame -> BEV, trained {r['steps']} steps × {r['batch_size']} on {r['train_frames']} frames of "
          f"`{r['train']}` ({r['train_seconds']:.0f} s, {r['threads']} thread(s), {r['parameters'] / 1e6:.2f} M "
-         f"parameters), scored on `{r['test']}` ({r['test_frames']} frames):"),
+         f"parameters, class weights frequency^-{r.get('weight_power', 0.5):g}), scored on `{r['test']}` "
+         f"({r['test_frames']} frames):"),
         "",
         "| BEV mIoU | BEV mIoU in view | " + " | ".join(f"IoU {c}" for c in BEV_CLASSES) + " | IoU vehicle in view |",
         "|---|---|" + "---|" * len(BEV_CLASSES) + "---|",
