@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from wmgen.data.manifest import Manifest
-from wmgen.fileio import atomic_write_json, atomic_write_text
+from wmgen.fileio import write_results
 from wmgen.sim.camera import bev_cells_in_view
 from wmgen.sim.config import BEV_CLASSES, SensorConfig
 from wmgen.studio.decode import parse_episode_ids
@@ -167,9 +167,7 @@ def bench(args: argparse.Namespace) -> dict:
             rows.setdefault(GROUP, []).append(row)
     results = {}
     for name, per_episode in rows.items():
-        mean = mean_metrics(per_episode)
-        in_view = [e["bev_miou_in_view"] for e in per_episode if e["bev_miou_in_view"] is not None]
-        mean["bev_miou_in_view"] = float(np.mean(in_view)) if in_view else None
+        mean = mean_metrics(per_episode, extra=("bev_miou_in_view",))
         results[name] = {"mean": mean, "episodes": per_episode}
         if name == "stylegan":
             results[name]["targets"] = {
@@ -264,13 +262,10 @@ def main() -> None:
     p.add_argument("--out", default=str(RESULTS / "decoders.json"))
     args = p.parse_args()
     res = bench(args)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out, res)
     table = markdown(res)
-    atomic_write_text(out.with_suffix(".md"), table)
+    paths = write_results(args.out, res, table)
     print(table)
-    print(f"wrote {out} and {out.with_suffix('.md')}")
+    print(f"wrote {paths[0]} and {paths[1]}")
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ import numpy as np
 
 from wmgen.data.format import read_drive
 from wmgen.data.manifest import Manifest
-from wmgen.fileio import atomic_write_json, atomic_write_text
+from wmgen.fileio import write_results
 from wmgen.sim.camera import bev_cells_in_view
 from wmgen.sim.config import BEV_CLASSES, SensorConfig
 from wmgen.studio.episodes import recorded_drives
@@ -113,11 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="benchmarks/results/bev_visibility", help="output path without suffix")
     args = ap.parse_args(argv)
     result = visibility(Path(args.data), Path(args.train) if args.train else None)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out.with_suffix(".json"), result)
-    atomic_write_text(out.with_suffix(".md"), to_markdown(result))
-    print(to_markdown(result))
+    table = to_markdown(result)
+    write_results(Path(args.out).with_suffix(".json"), result, table)
+    print(table)
     return 0
 
 

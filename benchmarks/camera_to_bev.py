@@ -31,7 +31,7 @@ from torch import nn
 
 from wmgen.data.format import read_drive
 from wmgen.data.manifest import Manifest
-from wmgen.fileio import atomic_write_json, atomic_write_text
+from wmgen.fileio import write_results
 from wmgen.sim.camera import bev_cells_in_view
 from wmgen.sim.config import BEV_CLASSES, SensorConfig
 from wmgen.studio.episodes import recorded_drives
@@ -83,11 +83,7 @@ def evaluate(net: CameraToBEV, rgb: np.ndarray, bev: np.ndarray, counts: list[in
             rows.append({"bev_miou": iou["miou"], "bev_iou": iou["per_class"], "frames": n,
                          "bev_miou_in_view": iv["miou"], "vehicle_in_view": iv["per_class"]["vehicle"]})
             start += n
-    out = mean_metrics(rows)
-    for key in ("bev_miou_in_view", "vehicle_in_view"):
-        vals = [r[key] for r in rows if r[key] is not None]
-        out[key] = float(np.mean(vals)) if vals else None
-    return out
+    return mean_metrics(rows, extra=("bev_miou_in_view", "vehicle_in_view"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,11 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         "parameters": sum(p.numel() for p in net.parameters()), "log": log,
         "test_metrics": evaluate(net, test_rgb, test_bev, test_counts, view),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out.with_suffix(".json"), result)
-    atomic_write_text(out.with_suffix(".md"), to_markdown(result))
-    print(to_markdown(result))
+    table = to_markdown(result)
+    write_results(Path(args.out).with_suffix(".json"), result, table)
+    print(table)
     return 0
 
 

@@ -37,6 +37,17 @@ def atomic_write_json(path: str | os.PathLike, data) -> None:
     atomic_write_text(path, json.dumps(data, indent=2, default=str) + "\n")
 
 
+def write_results(json_path: str | os.PathLike, data, markdown: str) -> tuple[Path, Path]:
+    """Write a benchmark's ``data`` to ``json_path`` and its ``markdown`` table beside it (the
+    same name with ``.md``), each atomically, creating the folder; returns the two paths."""
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    md_path = json_path.with_suffix(".md")
+    atomic_write_json(json_path, data)
+    atomic_write_text(md_path, markdown)
+    return json_path, md_path
+
+
 def latest_step(run_dir: str | os.PathLike, error: type[Exception], fix: str) -> Path | None:
     """The step folder ``RUN/latest.json`` points at (every trainer writes one), or None when
     there is no latest.json; an unreadable one raises ``error`` naming the file and ``fix``."""

@@ -146,10 +146,11 @@ def reconstruction_metrics(
     }
 
 
-def mean_metrics(rows: Sequence[dict]) -> dict:
-    """Mean of each numeric metric over episodes (per-class IoU too; None values skipped)."""
+def mean_metrics(rows: Sequence[dict], extra: Sequence[str] = ()) -> dict:
+    """Mean of each numeric metric over episodes (per-class IoU too; None values skipped), and
+    of the scalar keys ``extra`` that a caller adds to its rows."""
     out: dict = {}
-    for key in ("psnr_db", "ssim", "bev_miou", "temporal_consistency", "decode_fps"):
+    for key in ("psnr_db", "ssim", "bev_miou", "temporal_consistency", "decode_fps", *extra):
         vals = [r[key] for r in rows if r.get(key) is not None]
         out[key] = float(np.mean(vals)) if vals else None
     names = dict.fromkeys(n for r in rows for n in (r.get("bev_iou") or {}))  # class order kept
