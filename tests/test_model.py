@@ -154,6 +154,78 @@ def test_frozen_prior_passes_gradient_to_its_inputs_only():
     assert h.grad.abs().sum() > 0 and a.grad.abs().sum() > 0
 
 
+def test_frozen_history_passes_gradient_to_its_inputs_only():
+    from wmgen.model.rssm import RSSM
+
+    torch.manual_seed(0)
+    rssm = RSSM(RSSMConfig(state_dim=4, history_dim=6, hidden_dim=8, action_embed_dim=3, action_in_gru=True), obs_dim=5)
+    h, s, a = (torch.randn(2, n, requires_grad=True) for n in (6, 4, 2))
+    out, frozen = rssm.history(h, s, a), rssm.history(h, s, a, frozen=True)
+    assert torch.equal(out, frozen)
+    frozen.sum().backward()
+    assert all(q.grad is None for q in rssm.parameters())
+    assert all(x.grad.abs().sum() > 0 for x in (h, s, a))
+
+
+def _recover_grads(**loss) -> tuple[dict, dict[str, float]]:
+    from wmgen.model.world_model import LossConfig
+
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(**loss)))
+    _, terms = model.loss(fake_batch(), generator=torch.Generator().manual_seed(0))
+    if "recover" in terms:
+        model.zero_grad()
+        terms["recover"].backward()
+    norm = lambda m: sum(p.grad.abs().sum().item() for p in m.parameters() if p.grad is not None)
+    parts = {"policy": model.policy, "prior": model.rssm.prior_head, "gru": model.rssm.gru,
+             "posterior": model.rssm.posterior_head, "encoder": model.encoder, "decoder": model.decoder}
+    return terms, {k: norm(m) for k, m in parts.items()}
+
+
+def test_imagined_push_loss_trains_the_policy_alone():
+    """loss.recover_weight: the frozen world model imagines the policy's drive after a push;
+    the KL to the demonstration's posterior reaches the policy and nothing else."""
+    terms, _ = _recover_grads()
+    assert "recover" not in terms  # off by default: the paper's loss
+    terms, grads = _recover_grads(recover_weight=1.0, recover_horizon=2)
+    assert terms["recover"].item() > 0
+    assert grads["policy"] > 0
+    assert all(v == 0.0 for k, v in grads.items() if k != "policy"), grads
+
+
+def test_imagined_push_holds_the_steering_and_compares_the_following_frames():
+    from wmgen.model.world_model import LossConfig
+
+    torch.manual_seed(0)
+    model = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(recover_weight=1.0, recover_horizon=5)))
+    batch = fake_batch()
+    rollout = model.observe(model.encode(batch), batch["action"], generator=torch.Generator().manual_seed(0))
+    fed = []  # the actions the imagined drive followed
+    prior = model.rssm.prior
+    model.rssm.prior = lambda h, a, frozen=False: fed.append(a.detach()) or prior(h, a, frozen=frozen)
+    kl = model.imagined_push_kl(rollout, torch.Generator().manual_seed(1))
+    model.rssm.prior = prior
+    # a horizon longer than the episode is cut to the T - 1 frames after its first
+    assert kl.shape == (B, T - 1) and (kl > 0).all()
+    assert len(fed) == kl.shape[1]
+    steer = torch.stack(fed, 1)[..., 0]  # (B, K)
+    pushed = steer[:, : model.cfg.loss.recover_push_frames]
+    assert torch.allclose(pushed.abs(), torch.full_like(pushed, 30 / 45))  # the push held the steering
+    assert (pushed == pushed[:, :1]).all()  # one sign per episode
+    # with no push the imagined drive differs
+    other = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(recover_weight=1.0, recover_horizon=5,
+                                                                     recover_push=0.0)))
+    other.load_state_dict(model.state_dict())
+    assert not torch.allclose(kl, other.imagined_push_kl(rollout, torch.Generator().manual_seed(1)))
+    # a shorter horizon fits wherever t0 falls
+    short = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(recover_weight=1.0, recover_horizon=2)))
+    for seed in range(8):
+        assert short.imagined_push_kl(rollout, torch.Generator().manual_seed(seed)).shape == (B, 2)
+    for bad in ({"recover_weight": -1.0}, {"recover_horizon": 0}, {"recover_push": 1.5}):
+        with pytest.raises(ValueError, match="recover"):
+            LossConfig(**bad)
+
+
 def test_kl_applied_trains_the_prior_on_the_applied_actions_alone():
     """With kl_applied the prior's weights learn from what happened (the applied a_t-1), not from
     the policy's action: their gradient no longer depends on the policy; the policy still gets the KL's."""

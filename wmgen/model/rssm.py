@@ -131,10 +131,16 @@ class RSSM(nn.Module):
             cfg.history_dim + cfg.action_embed_dim, cfg.hidden_dim, cfg.state_dim, cfg.min_std, cfg.init_std
         )
 
-    def history(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
-        """H_t = GRU(H_{t-1}, s_t) (and a_t when ``action_in_gru``)."""
+    def history(
+        self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor | None = None, frozen: bool = False
+    ) -> torch.Tensor:
+        """H_t = GRU(H_{t-1}, s_t) (and a_t when ``action_in_gru``). ``frozen``: the GRU's
+        weights get no gradient from this call; h, s and the action still do."""
         x = torch.cat([s, action], dim=-1) if self.cfg.action_in_gru else s
-        return self.gru(self.gru_input(x), h)
+        if not frozen:
+            return self.gru(self.gru_input(x), h)
+        x = functional_call(self.gru_input, _detached(self.gru_input), (x,))
+        return functional_call(self.gru, _detached(self.gru), (x, h))
 
     def posterior(self, obs: torch.Tensor, h: torch.Tensor, expert_action: torch.Tensor) -> Gaussian:
         """q(ŝ_t | o_t, H_{t-1}, a*_{t-1})."""

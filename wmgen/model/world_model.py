@@ -80,6 +80,18 @@ class LossConfig:
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
     # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
     decode_frames: int | None = None
+    # Imagined pushes (not in the paper; its mechanism made explicit, docs/results.md session 9):
+    # from a random frame t0 of each episode, the frozen world model imagines the policy's own
+    # drive after a steering push (``recover_push`` in action units, positive or negative at
+    # random, held ``recover_push_frames`` frames), and KL(sg(q_{t0+k}) ‖ p_k) over the next
+    # ``recover_horizon`` frames pulls the imagined states back to the demonstration's. Only the
+    # policy learns from it (the prior, the GRU and the start state are frozen), so the policy
+    # learns to pick actions that steer the imagined drive back to the demonstrated one.
+    # 0 = off (the paper).
+    recover_weight: float = 0.0
+    recover_horizon: int = 8  # frames imagined from t0: the push's, then the policy's to correct it
+    recover_push: float = 30.0 / 45.0  # the study's 30° push
+    recover_push_frames: int = 3
 
     def __post_init__(self) -> None:
         if self.free_nats < 0 or self.free_nats_dyn < 0:
@@ -89,6 +101,15 @@ class LossConfig:
         for name in ("policy_kl_grad", "history_kl_grad"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"loss.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.recover_weight < 0:
+            raise ValueError(f"loss.recover_weight must be >= 0, got {self.recover_weight}")
+        if self.recover_horizon < 1 or self.recover_push_frames < 1:
+            raise ValueError(
+                f"loss.recover_horizon and loss.recover_push_frames must be >= 1, got "
+                f"{self.recover_horizon}/{self.recover_push_frames}"
+            )
+        if not 0.0 <= self.recover_push <= 1.0:
+            raise ValueError(f"loss.recover_push must be a steering action in [0, 1], got {self.recover_push}")
         if self.decode_frames is not None and self.decode_frames < 1:
             raise ValueError(f"loss.decode_frames must be >= 1 or None, got {self.decode_frames}")
 
@@ -300,7 +321,39 @@ class WorldModel(nn.Module):
             terms["kl"] = lc.kl_weight * kl
             terms["kl_raw"] = kl_dyn.mean().detach()  # the unclipped KL, for logging
             total = total + terms["kl"]
+            if lc.recover_weight > 0 and t_len >= 2:
+                terms["recover"] = lc.recover_weight * self.imagined_push_kl(rollout, generator).mean()
+                total = total + terms["recover"]
         return total, terms
+
+    def imagined_push_kl(self, rollout: Rollout, generator: torch.Generator | None = None) -> torch.Tensor:
+        """KL(sg(q_{t0+k}) ‖ p_k) (B, K) of the policy's imagined drive after a push at t0.
+
+        K = min(recover_horizon, T − 1); t0 is drawn once per batch so that K frames follow
+        it, the push's sign once per episode. The imagination starts from the posterior's (s_t0,
+        H_t0−1), detached, and runs the prior and the GRU with frozen weights: its gradient
+        reaches only the policy, through the actions it takes after (and, in acceleration,
+        during) the push.
+        """
+        lc = self.cfg.loss
+        q = rollout.posterior
+        b, t_len = rollout.states.shape[:2]
+        horizon = min(lc.recover_horizon, t_len - 1)
+        t0 = int(torch.randint(0, t_len - horizon, (1,), generator=generator).item())
+        sign = torch.randint(0, 2, (b, 1), generator=generator).to(rollout.states) * 2 - 1
+        push = sign * lc.recover_push
+        s, h = rollout.states[:, t0].detach(), rollout.histories[:, t0].detach()
+        kls = []
+        for k in range(horizon):
+            a = self._act(s, h)
+            if k < lc.recover_push_frames:
+                a = torch.cat([push, a[:, 1:]], dim=-1)  # the push holds the steering
+            h = self.rssm.history(h, s, a, frozen=True)
+            prior = self.rssm.prior(h, a, frozen=True)
+            s = prior.rsample(generator)
+            target = Gaussian(q.mean[:, t0 + k + 1].detach(), q.std[:, t0 + k + 1].detach())
+            kls.append(gaussian_kl(target, prior))
+        return torch.stack(kls, 1)
 
     # ------------------------------------------------------------------ deployment and imagination
 
