@@ -11,6 +11,12 @@ far beyond any run's length), with the posterior means (``observe(sample=False)`
 * (wm) how far the prior's mean moves when its action input a_{t-1} (the expert's, here) or its
   history H_{t-1} is swapped between random frames — a prior that ignores the action cannot
   imagine a push, and its KL cannot teach the policy anything through a_{t-1};
+* (wm) an imagined push (``WorldModel.imagine_push``, the ``loss.recover_weight`` term's rollout):
+  from a random frame the frozen world model imagines the policy's drive after a 30° push held
+  3 frames, and the same drive without it (same start, noise and sign). Reported: the KL to the
+  demonstration's posterior per imagined frame, pushed and unpushed, and the counter-steer —
+  how far the policy's steering after the push moves against it relative to the unpushed
+  drive (action units; > 0 = it steers back in imagination);
 * with ``--grad-sources``: for each term of the training loss (a training-mode forward, as
   ``wmgen train`` does it), the norm of its gradient in each module — which term shapes which
   part of the network.
@@ -42,6 +48,7 @@ def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch
     swap = torch.Generator().manual_seed(0)
     l1, swap_s, swap_h, post_std, spread, prior_std = [], [], [], [], [], []
     prior_swap_a, prior_swap_h = [], []
+    kl_pushed, kl_unpushed, counter = [], [], []
     for k in range(batches):
         idx = sampler.indices(10**6 + k)
         items = [dataset[i] for i in idx]
@@ -63,6 +70,12 @@ def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch
                 base = model.rssm.prior(h, a_prev).mean
                 prior_swap_a.append((model.rssm.prior(h, a_prev[perm]).mean - base).abs().mean())
                 prior_swap_h.append((model.rssm.prior(h[perm], a_prev).mean - base).abs().mean())
+                kp, ap, sign = model.imagine_push(r, torch.Generator().manual_seed(k))
+                k0, a0, _ = model.imagine_push(r, torch.Generator().manual_seed(k), push=0.0)
+                after = model.cfg.loss.recover_push_frames
+                kl_pushed.append(kp.mean(0))
+                kl_unpushed.append(k0.mean(0))
+                counter.append((-sign * (ap[:, after:, 0] - a0[:, after:, 0])).mean())
 
     def pair(xs):
         m = torch.stack(xs).mean(0).tolist()
@@ -80,6 +93,11 @@ def diagnose(checkpoint: str, dataset: EpisodeWindowDataset, batches: int, batch
         "prior_std": float(torch.stack(prior_std).mean()) if prior_std else None,
         "prior_change_when_action_swapped": float(torch.stack(prior_swap_a).mean()) if prior_swap_a else None,
         "prior_change_when_h_swapped": float(torch.stack(prior_swap_h).mean()) if prior_swap_h else None,
+        "imagined_push": None if not kl_pushed else {
+            "kl_pushed_per_frame": torch.stack(kl_pushed).mean(0).tolist(),
+            "kl_unpushed_per_frame": torch.stack(kl_unpushed).mean(0).tolist(),
+            "counter_steer": float(torch.stack(counter).mean()),
+        },
     }
 
 
@@ -144,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
             + (f"; prior mean moves {r['prior_change_when_action_swapped']:.4f} when a_t-1 is swapped, "
                f"{r['prior_change_when_h_swapped']:.4f} when H_t-1 is" if r["prior_std"] is not None else "")
         )
+        if r["imagined_push"]:
+            ip = r["imagined_push"]
+            print(f"  imagined push: KL to the demonstration {np.mean(ip['kl_pushed_per_frame']):.2f} nats/frame "
+                  f"(unpushed {np.mean(ip['kl_unpushed_per_frame']):.2f}); counter-steer {ip['counter_steer']:+.4f}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, {"data": args.data, "results": results})
     print(f"wrote {args.out}")

@@ -30,6 +30,10 @@ def test_diagnose_policy_with_gradient_sources(tiny_checkpoint, tiny_dataset, tm
     assert r["mode"] == "wm" and r["windows"] == 4
     assert all(math.isfinite(v) for v in r["action_l1"].values())
     assert r["prior_change_when_action_swapped"] > 0 and r["prior_change_when_h_swapped"] > 0
+    ip = r["imagined_push"]
+    assert len(ip["kl_pushed_per_frame"]) == len(ip["kl_unpushed_per_frame"]) >= 1
+    assert all(v > 0 for v in ip["kl_pushed_per_frame"] + ip["kl_unpushed_per_frame"])
+    assert ip["kl_pushed_per_frame"] != ip["kl_unpushed_per_frame"] and math.isfinite(ip["counter_steer"])
     grads = r["gradient_norms"]
     assert {"rgb", "bev", "action", "kl"} <= set(grads)
     assert grads["action"]["policy"] > 0 and grads["action"]["decoder"] == 0.0  # the action term skips the decoder

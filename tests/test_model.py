@@ -200,27 +200,25 @@ def test_imagined_push_holds_the_steering_and_compares_the_following_frames():
     model = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(recover_weight=1.0, recover_horizon=5)))
     batch = fake_batch()
     rollout = model.observe(model.encode(batch), batch["action"], generator=torch.Generator().manual_seed(0))
-    fed = []  # the actions the imagined drive followed
+    fed = []  # the actions the imagined drive followed, as the prior saw them
     prior = model.rssm.prior
     model.rssm.prior = lambda h, a, frozen=False: fed.append(a.detach()) or prior(h, a, frozen=frozen)
-    kl = model.imagined_push_kl(rollout, torch.Generator().manual_seed(1))
+    kl, actions, sign = model.imagine_push(rollout, torch.Generator().manual_seed(1))
     model.rssm.prior = prior
     # a horizon longer than the episode is cut to the T - 1 frames after its first
-    assert kl.shape == (B, T - 1) and (kl > 0).all()
-    assert len(fed) == kl.shape[1]
-    steer = torch.stack(fed, 1)[..., 0]  # (B, K)
-    pushed = steer[:, : model.cfg.loss.recover_push_frames]
-    assert torch.allclose(pushed.abs(), torch.full_like(pushed, 30 / 45))  # the push held the steering
-    assert (pushed == pushed[:, :1]).all()  # one sign per episode
-    # with no push the imagined drive differs
-    other = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(recover_weight=1.0, recover_horizon=5,
-                                                                     recover_push=0.0)))
-    other.load_state_dict(model.state_dict())
-    assert not torch.allclose(kl, other.imagined_push_kl(rollout, torch.Generator().manual_seed(1)))
+    assert kl.shape == (B, T - 1) and (kl > 0).all() and actions.shape == (B, T - 1, 2)
+    assert torch.equal(torch.stack(fed, 1), actions.detach())
+    pushed = actions[:, : model.cfg.loss.recover_push_frames, 0]
+    assert torch.allclose(pushed, (sign * 30 / 45).expand_as(pushed))  # the push held the steering
+    assert set(sign.flatten().tolist()) <= {-1.0, 1.0}
+    # without the push the imagined drive differs, from the same t0 and signs
+    kl0, actions0, sign0 = model.imagine_push(rollout, torch.Generator().manual_seed(1), push=0.0)
+    assert torch.equal(sign0, sign) and (actions0[:, : model.cfg.loss.recover_push_frames, 0] == 0).all()
+    assert not torch.allclose(kl, kl0)
     # a shorter horizon fits wherever t0 falls
     short = WorldModel(tiny_config(switch_prob=0.0, loss=LossConfig(recover_weight=1.0, recover_horizon=2)))
     for seed in range(8):
-        assert short.imagined_push_kl(rollout, torch.Generator().manual_seed(seed)).shape == (B, 2)
+        assert short.imagine_push(rollout, torch.Generator().manual_seed(seed))[0].shape == (B, 2)
     for bad in ({"recover_weight": -1.0}, {"recover_horizon": 0}, {"recover_push": 1.5}):
         with pytest.raises(ValueError, match="recover"):
             LossConfig(**bad)

@@ -322,18 +322,21 @@ class WorldModel(nn.Module):
             terms["kl_raw"] = kl_dyn.mean().detach()  # the unclipped KL, for logging
             total = total + terms["kl"]
             if lc.recover_weight > 0 and t_len >= 2:
-                terms["recover"] = lc.recover_weight * self.imagined_push_kl(rollout, generator).mean()
+                terms["recover"] = lc.recover_weight * self.imagine_push(rollout, generator)[0].mean()
                 total = total + terms["recover"]
         return total, terms
 
-    def imagined_push_kl(self, rollout: Rollout, generator: torch.Generator | None = None) -> torch.Tensor:
-        """KL(sg(q_{t0+k}) ‖ p_k) (B, K) of the policy's imagined drive after a push at t0.
+    def imagine_push(
+        self, rollout: Rollout, generator: torch.Generator | None = None, push: float | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The policy's imagined drive after a push at t0: (KL(sg(q_{t0+k}) ‖ p_k) (B, K), the
+        actions it followed (B, K, 2), the push's sign (B, 1)).
 
         K = min(recover_horizon, T − 1); t0 is drawn once per batch so that K frames follow
         it, the push's sign once per episode. The imagination starts from the posterior's (s_t0,
         H_t0−1), detached, and runs the prior and the GRU with frozen weights: its gradient
         reaches only the policy, through the actions it takes after (and, in acceleration,
-        during) the push.
+        during) the push. ``push`` overrides ``loss.recover_push`` (diagnostics: 0 = no push).
         """
         lc = self.cfg.loss
         q = rollout.posterior
@@ -341,9 +344,9 @@ class WorldModel(nn.Module):
         horizon = min(lc.recover_horizon, t_len - 1)
         t0 = int(torch.randint(0, t_len - horizon, (1,), generator=generator).item())
         sign = torch.randint(0, 2, (b, 1), generator=generator).to(rollout.states) * 2 - 1
-        push = sign * lc.recover_push
+        push = sign * (lc.recover_push if push is None else push)
         s, h = rollout.states[:, t0].detach(), rollout.histories[:, t0].detach()
-        kls = []
+        kls, acts = [], []
         for k in range(horizon):
             a = self._act(s, h)
             if k < lc.recover_push_frames:
@@ -353,7 +356,8 @@ class WorldModel(nn.Module):
             s = prior.rsample(generator)
             target = Gaussian(q.mean[:, t0 + k + 1].detach(), q.std[:, t0 + k + 1].detach())
             kls.append(gaussian_kl(target, prior))
-        return torch.stack(kls, 1)
+            acts.append(a)
+        return torch.stack(kls, 1), torch.stack(acts, 1), sign
 
     # ------------------------------------------------------------------ deployment and imagination
 
