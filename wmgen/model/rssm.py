@@ -63,8 +63,12 @@ def gaussian_kl(q: Gaussian, p: Gaussian) -> torch.Tensor:
     return 0.5 * (var_ratio + mahalanobis - 1.0 - torch.log(var_ratio)).sum(-1)
 
 
-def _detached(module: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach() for k, v in module.named_parameters()}
+def _call(module: nn.Module, frozen: bool, *args: torch.Tensor):
+    """``module(*args)``; ``frozen``: with its weights detached, so that only the inputs get a
+    gradient from the call."""
+    if not frozen:
+        return module(*args)
+    return functional_call(module, {k: v.detach() for k, v in module.named_parameters()}, args)
 
 
 class DreamerGRU(nn.Module):
@@ -137,10 +141,7 @@ class RSSM(nn.Module):
         """H_t = GRU(H_{t-1}, s_t) (and a_t when ``action_in_gru``). ``frozen``: the GRU's
         weights get no gradient from this call; h, s and the action still do."""
         x = torch.cat([s, action], dim=-1) if self.cfg.action_in_gru else s
-        if not frozen:
-            return self.gru(self.gru_input(x), h)
-        x = functional_call(self.gru_input, _detached(self.gru_input), (x,))
-        return functional_call(self.gru, _detached(self.gru), (x, h))
+        return _call(self.gru, frozen, _call(self.gru_input, frozen, x), h)
 
     def posterior(self, obs: torch.Tensor, h: torch.Tensor, expert_action: torch.Tensor) -> Gaussian:
         """q(ŝ_t | o_t, H_{t-1}, a*_{t-1})."""
@@ -149,7 +150,5 @@ class RSSM(nn.Module):
     def prior(self, h: torch.Tensor, action: torch.Tensor, frozen: bool = False) -> Gaussian:
         """p(s_t | H_{t-1}, a_{t-1}). ``frozen``: the prior's weights (its head and the action
         embedding) get no gradient from this call; h and the action still do."""
-        if not frozen:
-            return self.prior_head(torch.cat([h, self.action_embed(action)], dim=-1))
-        embed = functional_call(self.action_embed, _detached(self.action_embed), (action,))
-        return functional_call(self.prior_head, _detached(self.prior_head), (torch.cat([h, embed], dim=-1),))
+        embed = _call(self.action_embed, frozen, action)
+        return _call(self.prior_head, frozen, torch.cat([h, embed], dim=-1))

@@ -339,7 +339,7 @@ class WorldModel(nn.Module):
         during) the push. ``push`` overrides ``loss.recover_push`` (diagnostics: 0 = no push).
         """
         lc = self.cfg.loss
-        q = rollout.posterior
+        q = rollout.posterior.detach()
         b, t_len = rollout.states.shape[:2]
         horizon = min(lc.recover_horizon, t_len - 1)
         t0 = int(torch.randint(0, t_len - horizon, (1,), generator=generator).item())
@@ -354,8 +354,7 @@ class WorldModel(nn.Module):
             h = self.rssm.history(h, s, a, frozen=True)
             prior = self.rssm.prior(h, a, frozen=True)
             s = prior.rsample(generator)
-            target = Gaussian(q.mean[:, t0 + k + 1].detach(), q.std[:, t0 + k + 1].detach())
-            kls.append(gaussian_kl(target, prior))
+            kls.append(gaussian_kl(Gaussian(q.mean[:, t0 + k + 1], q.std[:, t0 + k + 1]), prior))
             acts.append(a)
         return torch.stack(kls, 1), torch.stack(acts, 1), sign
 
