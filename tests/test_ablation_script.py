@@ -70,3 +70,36 @@ def test_train_without_the_dataset_says_how_to_get_it(tmp_path):
     assert proc.returncode != 0
     assert "no dataset" in proc.stderr and "checkpoints/README.md" in proc.stderr
     assert not (ROOT / "runs" / "ablations" / "x").exists()
+
+
+def _seed_level():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("seed_level", ROOT / "benchmarks" / "seed_level.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_seed_level_permutation_p_counts_every_relabelling():
+    seed_level = _seed_level()
+    # 3 against 3 fully separated: only the observed split and its mirror are as extreme, 2 of 20
+    assert seed_level.permutation_p([0.1, 0.2, 0.3], [0.7, 0.8, 0.9]) == pytest.approx(0.1)
+    assert seed_level.permutation_p([0.5, 0.5], [0.5, 0.5]) == 1.0  # identical groups: every split ties
+    # 2 against 2: 6 splits, {0,1} and {2,3} as extreme as observed
+    assert seed_level.permutation_p([0.0, 0.1], [1.0, 1.1]) == pytest.approx(2 / 6)
+
+
+def test_seed_level_table_reads_the_committed_rows():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "seed_level.py"), "recon-rgb30-bc",
+                           "recon-rgb30-wm", "--conditions", "push,intersection"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60, check=False)
+    assert proc.returncode == 0, proc.stderr
+    rows = [line.split("|")[1:-1] for line in proc.stdout.splitlines()[2:]]
+    push_score = [c.strip() for c in rows[0]]
+    assert push_score[:2] == ["push", "driving score"]
+    assert push_score[2].startswith("47.8") and push_score[3].startswith("51.5")
+    assert push_score[4] == "+3.7" and push_score[5] == "1.00"  # one seed each: no test possible
+    assert rows[1][1].strip() == "recovered %"
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "seed_level.py"), "a", "b",
+                          "--conditions", "rain"], capture_output=True, text=True, timeout=60, check=False)
+    assert bad.returncode == 2 and "unknown condition 'rain'" in bad.stderr
