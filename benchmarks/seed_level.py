@@ -17,43 +17,41 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import statistics
 import sys
 from pathlib import Path
 
+from wmgen.eval.table import load_results
+
 ROOT = Path(__file__).resolve().parent.parent
 CONDITIONS = ("clean", "push", "heldout", "heldout-push", "intersection")
+METRICS = (("driving_score", "driving score"), ("recovery_rate", "recovered %"))
 
 
 def row_file(name: str, condition: str) -> Path:
+    """The results file of row NAME under CONDITION, where benchmarks/ablation.sh writes it."""
     if name in ("wm", "bc"):
         return ROOT / "benchmarks/results/study" / f"{name}-{condition}.json"
     return ROOT / "benchmarks/results/ablations" / f"{name}-{condition}.json"
 
 
-def seed_value(name: str, condition: str, metric: str) -> float | None:
-    """The metric averaged over the row's drives (None where not evaluated / not defined)."""
+def seed_values(name: str, condition: str) -> dict[str, float] | None:
+    """Each metric of METRICS averaged over the row's drives (absent where not defined, e.g.
+    recovery without pushes); None where the row was not evaluated under the condition."""
     f = row_file(name, condition)
     if not f.is_file():
         return None
-    summary = json.loads(f.read_text())["summary"]
-    if metric not in summary or summary[metric].get("mean") is None:
-        return None
-    return float(summary[metric]["mean"])
+    summary = load_results(f)["summary"]
+    return {m: float(summary[m]["mean"]) for m, _ in METRICS if summary.get(m, {}).get("mean") is not None}
 
 
 def permutation_p(a: list[float], b: list[float]) -> float:
     """Two-sided exact permutation p of mean(b) - mean(a) over all relabellings."""
-    pooled, k = a + b, len(a)
+    pooled, k, n = a + b, len(a), len(a) + len(b)
+    total = sum(pooled)
     observed = abs(statistics.fmean(b) - statistics.fmean(a))
-    hits = total = 0
-    for idx in itertools.combinations(range(len(pooled)), k):
-        ga = [pooled[i] for i in idx]
-        gb = [pooled[i] for i in range(len(pooled)) if i not in idx]
-        total += 1
-        hits += abs(statistics.fmean(gb) - statistics.fmean(ga)) >= observed - 1e-12
-    return hits / total
+    diffs = [abs((total - sum(ga)) / (n - k) - sum(ga) / k) for ga in itertools.combinations(pooled, k)]
+    return sum(d >= observed - 1e-12 for d in diffs) / len(diffs)
 
 
 def fmt(values: list[float], scale: float) -> str:
@@ -75,14 +73,15 @@ def main(argv: list[str] | None = None) -> int:
         if c not in CONDITIONS:
             print(f"seed_level.py: unknown condition {c!r}; known: {', '.join(CONDITIONS)}", file=sys.stderr)
             return 2
-        for metric, label in (("driving_score", "driving score"), ("recovery_rate", "recovered %")):
-            vals = [[seed_value(n, c, metric) for n in g] for g in groups]
-            if any(v is None for g in vals for v in g):
-                if metric == "driving_score":
-                    missing = [n for g, vs in zip(groups, vals) for n, v in zip(g, vs) if v is None]
-                    print(f"| {c} | {label} | not evaluated for {', '.join(missing)} | | | |")
+        rows = [[seed_values(n, c) for n in g] for g in groups]
+        missing = [n for g, vs in zip(groups, rows) for n, v in zip(g, vs) if v is None]
+        if missing:
+            print(f"| {c} | {METRICS[0][1]} | not evaluated for {', '.join(missing)} | | | |")
+            continue
+        for metric, label in METRICS:
+            if any(metric not in v for g in rows for v in g):
                 continue
-            a, b = vals
+            a, b = ([v[metric] for v in g] for g in rows)
             diff = (statistics.fmean(b) - statistics.fmean(a)) * 100
             print(f"| {c} | {label} | {fmt(a, 100)} | {fmt(b, 100)} | {diff:+.1f} | {permutation_p(a, b):.2f} |")
     return 0
