@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"seed_level.py: unknown condition {c!r}; known: {', '.join(CONDITIONS)}", file=sys.stderr)
             return 2
         rows = [[seed_values(n, c) for n in g] for g in groups]
-        missing = [n for g, vs in zip(groups, rows) for n, v in zip(g, vs) if v is None]
+        missing = [n for g, vs in zip(groups, rows, strict=True) for n, v in zip(g, vs, strict=True) if v is None]
         if missing:
             print(f"| {c} | {METRICS[0][1]} | not evaluated for {', '.join(missing)} | | | |")
             continue
