@@ -91,6 +91,27 @@ def test_world_model_shapes(ncam):
     assert set(terms) >= {"rgb", "bev", "action", "kl", "kl_raw"} and torch.isfinite(total)
 
 
+def test_scene_queries_read_several_tokens_into_one_observation():
+    from dataclasses import replace
+
+    base = tiny_config()
+    torch.manual_seed(0)
+    one = WorldModel(base)
+    assert one.encoder.scene_query.shape == (1, 1, 32)  # the shipped layout: one query
+    assert one.encoder.scene_out[1].in_features == 32
+    torch.manual_seed(0)
+    four = WorldModel(replace(base, encoder=replace(base.encoder, scene_queries=4)))
+    assert four.encoder.scene_query.shape == (1, 4, 32) and four.encoder.scene_out[1].in_features == 128
+    batch = fake_batch()
+    obs = four.encode(batch)
+    assert obs.shape == (B, T, 32) and torch.isfinite(obs).all()
+    # every query's token reaches o_t: each one's gradient is non-zero
+    obs.square().sum().backward()
+    assert (four.encoder.scene_query.grad.abs().sum(-1) > 0).all()
+    with pytest.raises(ValueError, match="scene_queries"):
+        EncoderConfig(scene_queries=0)
+
+
 def _policy_grad_from_kl(mode: str, **loss) -> float:
     from wmgen.model.world_model import LossConfig
 

@@ -4,7 +4,8 @@ Per time step t:
   F_t   = ViT(RGB_t) + MLP(camera intrinsics, extrinsics)     tokens of every camera
   M_t   = CrossAttention(queries F_t, keys/values F_{t-1})    motion: match patches over time
   S_t   = 4 × SelfAttention(M_t), 8 heads                      one token set for all cameras
-  o_t   = CrossAttention(learned query Q, S_t)                 one scene vector
+  o_t   = CrossAttention(learned query Q, S_t)                 one scene vector (K queries:
+                                                               K tokens, concatenated)
         + MLP(route BEV) + MLP(speed) + MLP(ego-motion) [+ MLP(GPS/IMU)]
 
 Shapes: rgb (B, T, NCAM, 3, H, W) in [0, 1]; route (B, T, 1, Hb, Wb) in {0, 1};
@@ -33,6 +34,7 @@ class EncoderConfig:
     heads: int = 8
     blocks: int = 4
     obs_dim: int = 128  # size of o_t (the paper: 512)
+    scene_queries: int = 1  # learned queries read out of S_t (the paper: 1); their tokens are concatenated
     route_grid: int = 16  # the route BEV is area-pooled to route_grid² before its MLP
     extra_dim: int = 0  # optional GPS/IMU vector appended per step (0 = unused)
     featurizer_weights: str | None = None  # local DINOv2 weights (HF folder or .pth); None = from scratch
@@ -41,6 +43,8 @@ class EncoderConfig:
     def __post_init__(self) -> None:
         if self.dim % self.heads:
             raise ValueError(f"encoder.dim ({self.dim}) must be divisible by encoder.heads ({self.heads})")
+        if self.scene_queries < 1:
+            raise ValueError(f"encoder.scene_queries must be >= 1, got {self.scene_queries}")
 
 
 def mlp(sizes: list[int], act: type[nn.Module] = nn.GELU) -> nn.Sequential:
@@ -92,9 +96,10 @@ class PerceptionEncoder(nn.Module):
             )
             for _ in range(cfg.blocks)
         )
-        self.scene_query = nn.Parameter(torch.randn(1, 1, cfg.dim) * 0.02)
+        k = cfg.scene_queries
+        self.scene_query = nn.Parameter(torch.randn(1, k, cfg.dim) * 0.02)
         self.scene_attn = CrossAttentionBlock(cfg.dim, cfg.heads)
-        self.scene_out = nn.Sequential(nn.LayerNorm(cfg.dim), nn.Linear(cfg.dim, cfg.obs_dim))
+        self.scene_out = nn.Sequential(nn.LayerNorm(k * cfg.dim), nn.Linear(k * cfg.dim, cfg.obs_dim))
         g = min(cfg.route_grid, route_size)
         self.route_grid = g
         self.route_mlp = mlp([g * g, cfg.obs_dim, cfg.obs_dim])
@@ -126,8 +131,8 @@ class PerceptionEncoder(nn.Module):
         x = self.motion_attn(tokens, prev_tokens)  # M_t (B', L, D)
         for block in self.self_attn:
             x = block(x)  # S_t (B', L, D)
-        q = self.scene_query.expand(x.shape[0], -1, -1)  # (B', 1, D)
-        return self.scene_out(self.scene_attn(q, x)[:, 0])  # (B', obs_dim)
+        q = self.scene_query.expand(x.shape[0], -1, -1)  # (B', K, D)
+        return self.scene_out(self.scene_attn(q, x).flatten(1))  # (B', K·D) → (B', obs_dim)
 
     def context(
         self, route: torch.Tensor, speed: torch.Tensor, ego_motion: torch.Tensor,
