@@ -103,3 +103,32 @@ def test_seed_level_table_reads_the_committed_rows():
     bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "seed_level.py"), "a", "b",
                           "--conditions", "rain"], capture_output=True, text=True, timeout=60, check=False)
     assert bad.returncode == 2 and "unknown condition 'rain'" in bad.stderr
+
+
+def _factor_table():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("factor_table", ROOT / "benchmarks" / "factor_table.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_factor_table_averages_seeds_and_lists_missing_rows(tmp_path, monkeypatch):
+    factor_table = _factor_table()
+    monkeypatch.setattr(factor_table, "FACTORS", (
+        ("reference", "shipped WM", factor_table.SHIPPED_WM),
+        ("switching probability", "p = 0.5", "wm-switch0.5+wm-switch0.5-seed1+wm-switch0.5-seed2"),
+        ("horizon", "a run not driven yet", "no-such-row"),
+    ))
+    out = tmp_path / "factors.md"
+    assert factor_table.main(["--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    cells = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[3:-1]] for line in lines[2:]}
+    # the shipped WM's three seeds score 71.4, 69.7, 69.6 clean (seed_level's test reads the same rows)
+    assert cells["shipped WM"][:2] == ["3", "70.2"]
+    assert cells["shipped WM"][2].startswith("53.9, ") and cells["shipped WM"][2].endswith(" %")
+    assert cells["p = 0.5"][1] == "71.4 (+1.1)"  # 75.5, 70.2, 68.4 against the shipped seeds
+    assert cells["a run not driven yet"][1:] == ["not evaluated"] * 4
+    # the expert reads the state: its held-out cells repeat its training-appearance ones
+    expert = cells["expert (privileged state)"]
+    assert expert[1] == expert[3] and expert[2] == expert[4]
