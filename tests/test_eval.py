@@ -180,3 +180,48 @@ def test_pool_training_seeds_averages_each_drive(tmp_path, capsys):
     pb.write_text(json.dumps(b))
     assert main(["compare", f"{pa}+{pb}", str(pa), "--paired", "--names", "pooled,A"]) == 0
     assert "| Driving score | -10.0 [" in capsys.readouterr().out  # A (0.2, 1.0) minus pooled (0.4, 1.0)
+
+
+def test_recorded_drives_are_taken_round_robin_over_scenarios():
+    from wmgen.eval.recording import recorded_indices
+
+    # plan order is group -> scenario -> episode: 4 scenarios x 2 episodes, the first drive of each first
+    assert recorded_indices(num_scenarios=4, episodes=2, groups=3, count=4) == [0, 2, 4, 6]
+    assert recorded_indices(num_scenarios=4, episodes=2, groups=3, count=5) == [0, 1, 2, 4, 6]
+    assert recorded_indices(num_scenarios=2, episodes=1, groups=2, count=3) == [0, 1, 2]  # next group after
+    assert recorded_indices(num_scenarios=1, episodes=2, groups=1, count=9) == [0, 1]
+
+
+def test_eval_writes_videos_and_a_rerun_recording_of_unchanged_drives(tiny_checkpoint, tmp_path, monkeypatch):
+    home = tmp_path / "home"
+    home.mkdir()
+    for var in ("HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
+        monkeypatch.setenv(var, str(home))
+    from rerun.chunk import RrdReader
+
+    from wmgen.cli import main
+    from wmgen.eval.table import load_results
+    from wmgen.studio.render import read_video
+
+    common = ["eval", "--checkpoint", str(tiny_checkpoint), "--scenarios", "highway,merge", "--seeds", "1",
+              "--episodes", "1", "--steps", "8", "--disturb", "30@2:3", "--workers", "0", "--quiet"]
+    assert main([*common, "--out", str(tmp_path / "plain.json")]) == 0
+    rrd, videos = tmp_path / "rec" / "drives.rrd", tmp_path / "videos"
+    assert main([*common, "--out", str(tmp_path / "rec.json"), "--video", str(videos), "--rerun", str(rrd),
+                 "--record-drives", "1"]) == 0
+    plain, rec = load_results(tmp_path / "plain.json"), load_results(tmp_path / "rec.json")
+    keys = ("frames", "end", "route_completion", "infractions", "driving_score", "mean_speed", "pushes")
+    assert [{k: d[k] for k in keys} for d in rec["drives"]] == [{k: d[k] for k in keys} for d in plain["drives"]]
+    first = rec["drives"][0]
+    assert rec["recordings"]["drives"] == [0]  # one drive asked for: the first scenario's
+    (video,) = rec["recordings"]["videos"]
+    assert video == str(videos / f"00_highway_{first['seed']}.mp4")
+    frames = read_video(video)
+    assert frames.shape[0] == first["frames"] and frames.shape[3] == 3 and frames.shape[2] >= 544
+    summary = str(RrdReader(rrd).store().summary())
+    base = f"/drives/00_highway_{first['seed']}"
+    for entity in ("/camera/front", "/bev", "/speed", "/action/policy/steering", "/action/applied/steering", "/push"):
+        assert base + entity in summary
+    assert "/drives/01_" not in summary and rec["recordings"]["rerun"] == str(rrd)
+    assert list(home.iterdir()) == []  # rerun wrote nothing into the (fake) home directory
+    assert main([*common, "--out", str(tmp_path / "x.json"), "--rerun", str(tmp_path / "x.txt")]) == 2

@@ -151,10 +151,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         checkpoint=None if args.expert else args.checkpoint, out=args.out, expert=args.expert,
         scenarios=tuple(args.scenarios), seeds=args.seeds, episodes=args.episodes, steps=args.steps,
         appearance=args.appearance, disturb=args.disturb, workers=args.workers, progress=not args.quiet,
+        video_dir=args.video, rerun=args.rerun, record_drives=args.record_drives,
     )
     result = run_eval(cfg)
     print(comparison_table([result]))
     print(f"wrote {args.out} ({len(result['drives'])} drives in {result['wall_s']:.0f} s)")
+    rec = result.get("recordings", {})
+    for path in rec.get("videos", []) + ([rec["rerun"]] if "rerun" in rec else []):
+        print(f"wrote {path}")
     return 0
 
 
@@ -396,6 +400,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--disturb", default="", metavar="SPEC", help="steering pushes, e.g. '30@100:3,-30@200:3'")
     p.add_argument("--workers", type=int, default=2, help="parallel drive processes (0 = in this process)")
     p.add_argument("--out", required=True, help="results.json to write")
+    p.add_argument("--video", default=None, metavar="DIR",
+                   help="also write an mp4 of each recorded drive here: camera | BEV, wanted and applied action")
+    p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="also write a rerun recording of the recorded drives")
+    p.add_argument("--record-drives", type=int, default=4, metavar="N",
+                   help="drives recorded by --video/--rerun, round-robin over the scenarios (default 4)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add("compare", cmd_compare, "Print results files side by side (a table like the paper's Table II).")

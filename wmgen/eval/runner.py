@@ -42,6 +42,9 @@ class EvalConfig:
     disturb: str = ""  # wmgen.sim.disturbance spec applied to every drive
     workers: int = 2
     progress: bool = True
+    video_dir: str | None = None  # an mp4 per recorded drive (wmgen.eval.recording)
+    rerun: str | None = None  # one .rrd of the recorded drives
+    record_drives: int = 4  # how many drives of the plan are recorded, round-robin over scenarios
 
     def __post_init__(self) -> None:
         if self.expert == (self.checkpoint is not None):
@@ -49,6 +52,10 @@ class EvalConfig:
         for name in ("seeds", "episodes", "steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"eval.{name} must be >= 1, got {getattr(self, name)}")
+        if (self.video_dir or self.rerun) and self.record_drives < 1:
+            raise ValueError(f"eval.record_drives must be >= 1 with --video or --rerun, got {self.record_drives}")
+        if self.rerun and not str(self.rerun).endswith(".rrd"):
+            raise ValueError(f"--rerun {self.rerun}: the recording file must end in .rrd")
 
 
 def _appearances(choice: str) -> tuple[str, ...]:
@@ -73,8 +80,12 @@ def plan_drives(cfg: EvalConfig) -> list[dict]:
     return plan
 
 
-def run_drive(agent, entry: dict, steps: int, disturb: str, sensors=None) -> dict:
-    """One closed-loop drive; returns every per-drive number (JSON-able)."""
+def run_drive(agent, entry: dict, steps: int, disturb: str, sensors=None, recorder: list | None = None) -> dict:
+    """One closed-loop drive; returns every per-drive number (JSON-able).
+
+    ``recorder``: a list that gets one dict per frame (camera, BEV, route, wanted and applied
+    action, speed, push) for ``wmgen.eval.recording``; the drive itself is unchanged by it.
+    """
     from wmgen.sim.disturbance import DisturbanceSchedule, parse_disturbances
     from wmgen.sim.world import DrivingWorld
 
@@ -82,10 +93,11 @@ def run_drive(agent, entry: dict, steps: int, disturb: str, sensors=None) -> dic
     world.reset()
     agent.reset(world)
     suite = None
-    if agent.needs_sensors:
+    if agent.needs_sensors or recorder is not None:
+        from wmgen.sim.config import SENSOR_PRESETS
         from wmgen.sim.sensors import SensorSuite
 
-        suite = SensorSuite(sensors)
+        suite = SensorSuite(sensors if sensors is not None else SENSOR_PRESETS["small"])
     rng = np.random.default_rng([entry["seed"], 0x5E15])
     schedule = DisturbanceSchedule(parse_disturbances(disturb))
     duration = steps * M.DT
@@ -107,9 +119,13 @@ def run_drive(agent, entry: dict, steps: int, disturb: str, sensors=None) -> dic
             obs = suite.render(scene, entry["appearance"], rng)
             obs["intrinsics"], obs["extrinsics"] = suite.intrinsics, suite.extrinsics
         t0 = time.perf_counter()
-        wanted = agent.act(world, scene, obs)
+        wanted = agent.act(world, scene, obs if agent.needs_sensors else None)
         latencies.append(time.perf_counter() - t0)
         applied, active = schedule.apply(t, wanted)
+        if recorder is not None:
+            recorder.append({"rgb": obs["rgb"], "bev": obs["bev"], "route": obs["route"],
+                             "policy": np.asarray(wanted, np.float32), "applied": np.asarray(applied, np.float32),
+                             "speed": np.float32(scene.speed), "push": bool(active)})
         if active and schedule.active(t).start == t:
             push_paths[t] = world.route_polyline(ahead_m=300.0)  # longer than the recovery window drives
         agent.applied(applied)
@@ -204,9 +220,14 @@ def _init_worker(checkpoint: str | None) -> None:
         _SENSORS = _AGENT.sensors
 
 
-def _run(args: tuple[dict, int, str]) -> dict:
-    entry, steps, disturb = args
-    return run_drive(_AGENT, entry, steps, disturb, _SENSORS)
+def _run(args: tuple[dict, int, str, bool]) -> tuple[dict, dict | None]:
+    """One drive in a worker: its results, and its recorded frames (stacked) when asked."""
+    from wmgen.eval.recording import stack_frames
+
+    entry, steps, disturb, record = args
+    frames: list | None = [] if record else None
+    drive = run_drive(_AGENT, entry, steps, disturb, _SENSORS, recorder=frames)
+    return drive, (stack_frames(frames) if frames else None)
 
 
 # ----------------------------------------------------------------------------- aggregate
@@ -244,6 +265,22 @@ def summarise_per_scenario(drives: list[dict], scenarios, groups: int) -> dict:
     return {sc: summarise([d for d in drives if d["scenario"] == sc], groups) for sc in scenarios}
 
 
+def _write_recordings(cfg: EvalConfig, agent_info: dict, recorded: list, camera_names: list[str]) -> dict:
+    """The mp4s and the .rrd of the recorded drives; returns where they went (for results.json)."""
+    from wmgen.eval import recording
+
+    kind = agent_info["kind"]
+    out: dict = {"drives": [k for k, _, _ in recorded]}
+    if cfg.video_dir:
+        out["videos"] = [
+            str(recording.write_drive_video(Path(cfg.video_dir) / f"{recording.drive_name(k, d)}.mp4", kind, d, f))
+            for k, d, f in recorded
+        ]
+    if cfg.rerun:
+        out["rerun"] = str(recording.write_rerun(cfg.rerun, kind, recorded, camera_names))
+    return out
+
+
 def run_eval(cfg: EvalConfig) -> dict:
     from wmgen.sim.disturbance import parse_disturbances
     from wmgen.sim.scenarios import get_scenario
@@ -251,38 +288,53 @@ def run_eval(cfg: EvalConfig) -> dict:
     for sc in cfg.scenarios:
         get_scenario(sc)
     parse_disturbances(cfg.disturb)
+    from wmgen.sim.config import SENSOR_PRESETS
+
     agent_info: dict = {"kind": "expert"}
+    cameras = [c.name for c in SENSOR_PRESETS["small"].cameras]  # what the expert's recordings show
     if cfg.checkpoint is not None:
         from wmgen.training.checkpoint import load_model
 
         _, meta = load_model(cfg.checkpoint)  # fails early, with a named error, on a bad checkpoint
         agent_info = {"kind": meta["config"]["mode"], "checkpoint": meta["path"], "provenance": meta["provenance"]}
+        cameras = [c["name"] for c in (meta.get("sensors") or {}).get("cameras", [])] or cameras
     plan = plan_drives(cfg)
     t0 = time.perf_counter()
-    tasks = [(e, cfg.steps, cfg.disturb) for e in plan]
+    record = set()
+    if cfg.video_dir or cfg.rerun:
+        from wmgen.eval.recording import recorded_indices
+
+        record = set(recorded_indices(len(cfg.scenarios), cfg.episodes, cfg.seeds, cfg.record_drives))
+    tasks = [(e, cfg.steps, cfg.disturb, i in record) for i, e in enumerate(plan)]
     bar = None
     if cfg.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(tasks), desc=f"eval {agent_info['kind']}", unit="drive", dynamic_ncols=True)
-    drives = []
+    drives, recorded = [], []
+
+    def collect(done: tuple[dict, dict | None]) -> None:
+        drive, frames = done
+        if frames is not None:
+            recorded.append((len(drives), drive, frames))
+        drives.append(drive)
+        if bar is not None:
+            bar.update(1)
+
     if cfg.workers <= 0:
         _init_worker(cfg.checkpoint)
         for task in tasks:
-            drives.append(_run(task))
-            if bar is not None:
-                bar.update(1)
+            collect(_run(task))
     else:
         import multiprocessing as mp
 
         with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                  initargs=(cfg.checkpoint,)) as pool:
-            for d in pool.map(_run, tasks):
-                drives.append(d)
-                if bar is not None:
-                    bar.update(1)
+            for done in pool.map(_run, tasks):
+                collect(done)
     if bar is not None:
         bar.close()
+    recordings = _write_recordings(cfg, agent_info, recorded, cameras) if recorded else {}
     result = {
         "format": "wmgen-eval-v1",
         "config": asdict(cfg),
@@ -291,6 +343,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         "summary": summarise(drives, cfg.seeds),
         "per_scenario": summarise_per_scenario(drives, cfg.scenarios, cfg.seeds),
         "drives": drives,
+        **({"recordings": recordings} if recordings else {}),
     }
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
