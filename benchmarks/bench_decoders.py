@@ -198,8 +198,8 @@ def markdown(res: dict) -> str:
         "",
         "| decoder | frames | RGB PSNR (dB) | RGB SSIM | BEV mIoU | BEV mIoU in view | "
         + " | ".join(f"IoU {c}" for c in BEV_CLASSES)
-        + " | temporal consistency | decode fps |",
-        "|---" * (8 + len(BEV_CLASSES)) + "|",
+        + " | temporal consistency | sharpness | decode fps |",
+        "|---" * (9 + len(BEV_CLASSES)) + "|",
     ]
 
     def f(v, fmt):
@@ -211,7 +211,7 @@ def markdown(res: dict) -> str:
         lines.append(
             f"| {name} | {m['frames']} | {f(m['psnr_db'], '.2f')} | {f(m['ssim'], '.3f')} | "
             f"{f(m['bev_miou'], '.3f')} | {f(m.get('bev_miou_in_view'), '.3f')} | {ious} | {f(m['temporal_consistency'], '.4f')} | "
-            f"{f(m['decode_fps'], '.0f')} |"
+            f"{f(m.get('sharpness'), '.2f')} | {f(m['decode_fps'], '.0f')} |"
         )
     # the appearance sets the colour of most pixels: PSNR per appearance shows which ones a
     # decoder tells apart (mean over the drives of each; a drive's PSNR is its frames' mean)

@@ -87,6 +87,22 @@ def test_temporal_consistency_known_value():
         quality.temporal_consistency(real[:1], real[:1])
 
 
+def test_sharpness_ratio_of_blurred_noisy_and_flat_images():
+    rng = np.random.default_rng(0)
+    real = rng.random((2, 16, 16, 3))
+    assert quality.sharpness(real, real) == pytest.approx(1.0)
+    assert quality.sharpness(real * 0.5, real) == pytest.approx(0.25)  # energy is quadratic in contrast
+    blurred = (real + np.roll(real, 1, axis=1) + np.roll(real, 1, axis=2) + np.roll(real, (1, 1), axis=(1, 2))) / 4
+    assert 0.0 < quality.sharpness(blurred, real) < 0.5
+    flat = np.full_like(real, 0.4)
+    assert quality.sharpness(flat, real) == 0.0 and quality.sharpness(real, flat) is None
+    # a linear ramp has no Laplacian response: the ratio ignores smooth gradients
+    ramp = np.broadcast_to(np.linspace(0, 1, 16)[None, None, :, None], real.shape)
+    assert quality.sharpness(real + ramp, real) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="shapes differ"):
+        quality.sharpness(real[:1], real)
+
+
 def test_reconstruction_and_mean_metrics():
     rng = np.random.default_rng(1)
     rgb = rng.integers(0, 256, (3, 1, 16, 16, 3), dtype=np.uint8)
@@ -94,6 +110,7 @@ def test_reconstruction_and_mean_metrics():
     m = quality.reconstruction_metrics(rgb, rgb.astype(np.float32) / 255, bev, bev, BEV_CLASSES)
     assert m["psnr_db"] == 100.0 and m["ssim"] == pytest.approx(1.0) and m["bev_miou"] == 1.0
     assert m["temporal_consistency"] == pytest.approx(0.0, abs=1e-7) and m["frames"] == 3
+    assert m["sharpness"] == pytest.approx(1.0)
     mean = quality.mean_metrics(
         [{**m, "psnr_db": 20.0}, {**m, "psnr_db": 30.0, "temporal_consistency": None}]
     )

@@ -385,12 +385,12 @@ def format_summary(summary: dict) -> str:
     lines = []
     for r in summary["episodes"]:
         m = r["reconstruction"]["metrics"]
-        tc = m["temporal_consistency"]
+        tc, sh = m["temporal_consistency"], m.get("sharpness")
         lines.append(
             f"{r['name']}: PSNR {m['psnr_db']:.2f} dB, SSIM {m['ssim']:.3f}, BEV mIoU "
             f"{m['bev_miou']:.3f}, "
-            f"temporal {'n/a' if tc is None else f'{tc:.4f}'}, {m['decode_fps']:.0f} frames/s "
-            "decoded"
+            f"temporal {'n/a' if tc is None else f'{tc:.4f}'}, sharpness {'n/a' if sh is None else f'{sh:.2f}'}, "
+            f"{m['decode_fps']:.0f} frames/s decoded"
         )
         lines.append(f"  {r['reconstruction']['files']['webm']}")
         lines += [f"  {im['files']['webm']}  ({im['script']})" for im in r["imagined"]]

@@ -18,6 +18,13 @@ last (…, H, W, C) unless ``channel_axis`` says otherwise.
   the decoded video changes exactly as the real one; a decoder that flickers or freezes
   while the scene moves scores higher. Same units as the images (0..1).
 
+* ``sharpness`` — the decoded frames' high-frequency energy over the real ones': the mean
+  squared response of the 3×3 Laplacian to the grey image (mean of the channels), pooled
+  over every frame and camera given, decoded divided by real. 1 = as much fine detail as the
+  real frames; a blurry decoder (regression to the mean) scores below 1, one that adds noise
+  or false texture above. It says nothing about whether the detail is in the right place
+  (PSNR and SSIM do); it is what "visibly sharper" means, measured.
+
 ``reconstruction_metrics`` applies all of them to a real/decoded episode pair.
 """
 
@@ -123,6 +130,26 @@ def temporal_consistency(decoded, real) -> float:
     return float(np.mean(np.abs(np.diff(d, axis=0) - np.diff(r, axis=0))))
 
 
+def _laplacian_energy(images: np.ndarray) -> float:
+    """Mean squared 3×3 Laplacian response of the grey version of (…, H, W, C) images."""
+    g = images.mean(axis=-1)
+    lap = (g[..., :-2, 1:-1] + g[..., 2:, 1:-1] + g[..., 1:-1, :-2] + g[..., 1:-1, 2:]
+           - 4.0 * g[..., 1:-1, 1:-1])
+    return float(np.mean(np.square(lap, dtype=np.float64)))
+
+
+def sharpness(decoded, real) -> float | None:
+    """High-frequency energy of ``decoded`` over that of ``real`` (same shape, (…, H, W, C));
+    None when the real images have none (flat)."""
+    d, r = _float(decoded), _float(real)
+    if d.shape != r.shape:
+        raise ValueError(f"sharpness: shapes differ: {d.shape} vs {r.shape}")
+    if d.shape[-2] < 3 or d.shape[-3] < 3:
+        raise ValueError(f"sharpness needs images of at least 3×3 pixels, got {d.shape}")
+    real_energy = _laplacian_energy(r)
+    return None if real_energy == 0.0 else _laplacian_energy(d) / real_energy
+
+
 def reconstruction_metrics(
     real_rgb, decoded_rgb, real_bev, decoded_bev, classes: Sequence[str]
 ) -> dict:
@@ -142,6 +169,7 @@ def reconstruction_metrics(
         "bev_miou": iou["miou"],
         "bev_iou": iou["per_class"],
         "temporal_consistency": temporal_consistency(d, r) if len(r) >= 2 else None,
+        "sharpness": sharpness(d, r),
         "frames": len(r),
     }
 
@@ -150,7 +178,7 @@ def mean_metrics(rows: Sequence[dict], extra: Sequence[str] = ()) -> dict:
     """Mean of each numeric metric over episodes (per-class IoU too; None values skipped), and
     of the scalar keys ``extra`` that a caller adds to its rows."""
     out: dict = {}
-    for key in ("psnr_db", "ssim", "bev_miou", "temporal_consistency", "decode_fps", *extra):
+    for key in ("psnr_db", "ssim", "bev_miou", "temporal_consistency", "sharpness", "decode_fps", *extra):
         vals = [r[key] for r in rows if r.get(key) is not None]
         out[key] = float(np.mean(vals)) if vals else None
     names = dict.fromkeys(n for r in rows for n in (r.get("bev_iou") or {}))  # class order kept
