@@ -6,6 +6,6 @@ Modules (import them directly; this package imports nothing heavy on its own):
 * ``imagine`` — ``warm_up``, action scripts (``parse_action_script``), ``imagine``;
 * ``decoding`` — ``resolve_decoder``, ``decode_latents``;
 * ``render`` — ``frame_panel``, ``grid``, ``write_video``, ``write_png``;
-* ``quality`` — ``psnr``, ``ssim``, ``bev_iou``, ``temporal_consistency``;
+* ``quality`` — ``psnr``, ``ssim``, ``bev_iou``, ``temporal_consistency``, ``sharpness``;
 * ``decode`` — the library function behind ``wmgen decode``.
 """
