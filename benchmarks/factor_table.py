@@ -37,7 +37,7 @@ BC = "bc+bc-seed1+bc-seed2"
 # world model only where named (checkpoints/README.md has the shipped command).
 FACTORS: tuple[tuple[str, str, str], ...] = (
     ("reference", "behaviour cloning (shipped BC)", BC),
-    ("reference", "world model (shipped WM: KL 0.1, p = 0.15, 1 free nat, 12 frames, 256 drives)", SHIPPED_WM),
+    ("reference", "world model (shipped WM: KL 0.1, p = 0.15, free nats 1 representation / 0 dynamics, 12 frames, 256 drives)", SHIPPED_WM),
     ("switching probability", "p = 0 (never continue from the prior)", "wm-switch0+wm-switch0-seed1"),
     ("switching probability", "p = 0.5", "wm-switch0.5+wm-switch0.5-seed1+wm-switch0.5-seed2"),
     ("switching probability", "p = 1 (the prior after the first frame)", "wm-switch1"),
