@@ -16,6 +16,7 @@ not evaluated, so the table can be printed while runs are still being driven.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import statistics
 import sys
@@ -56,21 +57,27 @@ FACTORS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+# every row's file is read once, however many cells (and differences) use it
+_seed_values = functools.lru_cache(maxsize=None)(seed_level.seed_values)
+
+
 def seed_means(rows: str, condition: str, metric: str = "driving_score") -> list[float] | None:
     """The metric of each training seed's row (in percent), or None if any row lacks the condition."""
-    values = [seed_level.seed_values(name, condition) for name in rows.split("+")]
+    values = [_seed_values(name, condition) for name in rows.split("+")]
     if any(v is None or metric not in v for v in values):
         return None
     return [v[metric] * 100 for v in values]
 
 
-def cell(rows: str, condition: str) -> str:
+def cell(rows: str, condition: str, baseline: str | None = SHIPPED_WM) -> str:
+    """Seed mean, its difference to ``baseline``'s (none for the baseline itself or None), and
+    after pushes the share recovered."""
     vals = seed_means(rows, condition)
     if vals is None:
         return "not evaluated"
     text = f"{statistics.fmean(vals):.1f}"
-    if rows != SHIPPED_WM:
-        base = seed_means(SHIPPED_WM, condition)
+    if baseline is not None and rows != baseline:
+        base = seed_means(baseline, condition)
         if base is not None:
             text += f" ({statistics.fmean(vals) - statistics.fmean(base):+.1f})"
     if condition.endswith("push"):
@@ -82,15 +89,7 @@ def cell(rows: str, condition: str) -> str:
 
 def expert_cell(condition: str) -> str:
     """The expert reads the simulator state, so its held-out-appearance cells are its training ones."""
-    condition = condition.removeprefix("heldout").lstrip("-") or "clean"
-    f = ROOT / "benchmarks/results/study" / f"expert-{condition}.json"
-    if not f.is_file():
-        return "not evaluated"
-    s = seed_level.load_results(f)["summary"]
-    text = f"{s['driving_score']['mean'] * 100:.1f}"
-    if condition.endswith("push") and s.get("recovery_rate", {}).get("mean") is not None:
-        text += f", {s['recovery_rate']['mean'] * 100:.0f} %"
-    return text
+    return cell("expert", condition.removeprefix("heldout").lstrip("-") or "clean", baseline=None)
 
 
 def table() -> str:

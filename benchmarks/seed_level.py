@@ -29,8 +29,9 @@ METRICS = (("driving_score", "driving score"), ("recovery_rate", "recovered %"))
 
 
 def row_file(name: str, condition: str) -> Path:
-    """The results file of row NAME under CONDITION, where benchmarks/ablation.sh writes it."""
-    if name in ("wm", "bc"):
+    """The results file of row NAME under CONDITION, where benchmarks/ablation.sh writes it
+    ("expert", "wm", "bc": the shipped study's rows)."""
+    if name in ("expert", "wm", "bc"):
         return ROOT / "benchmarks/results/study" / f"{name}-{condition}.json"
     return ROOT / "benchmarks/results/ablations" / f"{name}-{condition}.json"
 

@@ -72,16 +72,17 @@ def test_train_without_the_dataset_says_how_to_get_it(tmp_path):
     assert not (ROOT / "runs" / "ablations" / "x").exists()
 
 
-def _seed_level():
+def _benchmark(name: str):
+    """A script of benchmarks/ (not a package) as a module."""
     import importlib.util
-    spec = importlib.util.spec_from_file_location("seed_level", ROOT / "benchmarks" / "seed_level.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
 def test_seed_level_permutation_p_counts_every_relabelling():
-    seed_level = _seed_level()
+    seed_level = _benchmark("seed_level")
     # 3 against 3 fully separated: only the observed split and its mirror are as extreme, 2 of 20
     assert seed_level.permutation_p([0.1, 0.2, 0.3], [0.7, 0.8, 0.9]) == pytest.approx(0.1)
     assert seed_level.permutation_p([0.5, 0.5], [0.5, 0.5]) == 1.0  # identical groups: every split ties
@@ -105,16 +106,8 @@ def test_seed_level_table_reads_the_committed_rows():
     assert bad.returncode == 2 and "unknown condition 'rain'" in bad.stderr
 
 
-def _factor_table():
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("factor_table", ROOT / "benchmarks" / "factor_table.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_factor_table_averages_seeds_and_lists_missing_rows(tmp_path, monkeypatch):
-    factor_table = _factor_table()
+    factor_table = _benchmark("factor_table")
     monkeypatch.setattr(factor_table, "FACTORS", (
         ("reference", "shipped WM", factor_table.SHIPPED_WM),
         ("switching probability", "p = 0.5", "wm-switch0.5+wm-switch0.5-seed1+wm-switch0.5-seed2"),
