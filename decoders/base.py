@@ -9,14 +9,19 @@ camera RGB clips and BEV semantics. Two kinds exist:
 * post-hoc decoders (``joint = False``, e.g. latent diffusion) train afterwards on
   the frozen world model's latent sequences.
 
+Optional keywords a decoder may take (callers pass only those its ``decode``/``loss`` name,
+see ``accepts``): ``steps`` and ``generator`` (sampling decoders), ``reference`` (one real
+camera frame per sequence, (B, NCAM, 3, H, W) in [0, 1], whose appearance to render).
+
 Value ranges: ``DecodedFrames.rgb`` is in [0, 1] after ``decode`` (raw, unclamped
 inside ``forward``); ``bev_logits`` are unnormalised class scores.
 """
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import asdict, dataclass
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import torch
 from torch import nn
@@ -87,6 +92,15 @@ class Decoder(nn.Module):
 
     def config_dict(self) -> dict:
         return asdict(self.config)
+
+
+def accepts(method: Callable, option: str) -> bool:
+    """Whether a decoder's ``decode``/``loss`` names the keyword ``option`` (e.g. ``steps``,
+    ``generator``, ``reference``); a bare ``**options`` does not count."""
+    try:
+        return option in inspect.signature(method).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 @torch.no_grad()

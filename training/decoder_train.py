@@ -16,7 +16,6 @@ The raw (non-EMA) weights sit in training_state.safetensors under ``train.`` for
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import os
@@ -190,7 +189,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
     """Train (or resume) a post-hoc decoder run; returns a summary."""
     from safetensors.torch import load_file
     from torch.utils.data import default_collate
-    from wmgen.decoders.base import init_decoder_from_dataset
+    from wmgen.decoders.base import accepts, init_decoder_from_dataset
     from wmgen.training.checkpoint import load_model, load_training_state, provenance
     from wmgen.training.loop import one_cycle
 
@@ -232,7 +231,8 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
         ema = {n: params[n].detach().clone() for n in train_names}
     pr.truncate_metrics(run, start)
     prov = provenance(cfg.data)
-    takes_generator = "generator" in inspect.signature(decoder.loss).parameters
+    takes_generator = accepts(decoder.loss, "generator")
+    takes_reference = accepts(decoder.loss, "reference")
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -249,15 +249,16 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
     values: dict[str, float] = {}
     last = ckpt
     for step in range(start, cfg.steps):
-        batch = default_collate(
-            [dataset[i] for i in pr.step_indices(cfg.seed, step, len(dataset), cfg.batch_size)]
-        )
+        batch_indices = pr.step_indices(cfg.seed, step, len(dataset), cfg.batch_size)
+        batch = default_collate([dataset[i] for i in batch_indices])
         with torch.no_grad():
             z = model.observe(
                 model.encode(batch), batch["applied_action"], sample=False
             ).latents  # (B, T, L)
         gen.manual_seed(pr.step_seed(cfg.seed, step))
         kw = {"generator": gen} if takes_generator else {}
+        if takes_reference:  # one random frame of each window's drive (its appearance, not its layout)
+            kw["reference"] = dataset.reference_frames(batch_indices, seed=pr.step_seed(cfg.seed, step, salt=1))
         total, terms = decoder.loss(z, batch["rgb"], batch["bev"], **kw)
         values = {
             "total": float(total.detach()),

@@ -39,11 +39,27 @@ class StyleGANConfig:
     # image and learns what varies (the bias-to-the-prior trick of classifier heads, per pixel).
     # False is the default so that checkpoints written before this field load unchanged.
     data_prior: bool = False
+    # Appearance from a reference frame. The world model's latent need not carry the weather and
+    # light of a drive (the policy does not need them; the shipped latent names the appearance of
+    # 44 % of held-out frames), so a decoder of the latent alone paints the wrong sky. With
+    # ``appearance_dim`` > 0 a small convolutional encoder reads ONE real camera frame of the same
+    # drive (the first frame of a render; in training a random frame of the window's drive, so it
+    # cannot carry the window's layout), pools it over the whole image to ``appearance_dim``
+    # numbers and feeds them to the mapping network beside z. Without a reference a learned
+    # "unknown appearance" code is used; ``appearance_dropout`` of the training samples get it,
+    # so the decoder also renders from the latent alone. 0 (off) is the default so that
+    # checkpoints written before this field load unchanged.
+    appearance_dim: int = 0
+    appearance_dropout: float = 0.1
 
     def __post_init__(self) -> None:
         if self.mapping_layers < 1:
             raise ValueError(f"stylegan.mapping_layers must be >= 1, got {self.mapping_layers}")
         if self.loss_scales < 1:
             raise ValueError(f"stylegan.loss_scales must be >= 1, got {self.loss_scales}")
+        if self.appearance_dim < 0:
+            raise ValueError(f"stylegan.appearance_dim must be >= 0 (0 = off), got {self.appearance_dim}")
+        if not 0.0 <= self.appearance_dropout < 1.0:
+            raise ValueError(f"stylegan.appearance_dropout must be in [0, 1), got {self.appearance_dropout}")
         if self.bev_class_weights is not None:
             object.__setattr__(self, "bev_class_weights", tuple(float(w) for w in self.bev_class_weights))

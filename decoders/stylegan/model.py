@@ -9,6 +9,9 @@ carries the time context. Three options for short trainings (config): ``spatial_
 adds a linear map of w to the constant, ``skip`` makes each scale's head a residual
 over the upsampled coarser output (StyleGAN2's skip generator), and ``equalized_lr=False``
 stores the convolutions' weights at their scale instead of StyleGAN's run-time scaling.
+With ``appearance_dim`` > 0 the mapping network also reads an appearance code pooled from
+one real reference frame of the drive (``reference``, (B, NCAM, 3, H, W) in [0, 1]): the
+weather and light that the world model's latent need not carry.
 """
 
 from __future__ import annotations
@@ -112,6 +115,28 @@ class SynthesisBranch(nn.Module):
         return outs
 
 
+class AppearanceEncoder(nn.Module):
+    """A reference camera frame (N, NCAM, 3, H, W) in [0, 1] → appearance code (N, dim): three
+    stride-2 convolutions, then the mean over the whole image, so that the code holds the
+    frame's colours and light but little of where things are."""
+
+    def __init__(self, num_cameras: int, dim: int, width: int = 32) -> None:
+        super().__init__()
+        self.convs = nn.Sequential(
+            nn.Conv2d(3 * num_cameras, width, 3, stride=2, padding=1),
+            nn.LeakyReLU(0.2),
+            nn.Conv2d(width, 2 * width, 3, stride=2, padding=1),
+            nn.LeakyReLU(0.2),
+            nn.Conv2d(2 * width, 2 * width, 3, stride=2, padding=1),
+            nn.LeakyReLU(0.2),
+        )
+        self.out = nn.Linear(2 * width, dim)
+
+    def forward(self, reference: torch.Tensor) -> torch.Tensor:
+        x = self.convs(reference.flatten(1, 2) * 2.0 - 1.0)
+        return self.out(x.mean(dim=(2, 3)))
+
+
 class StyleGANDecoder(Decoder):
     name = "stylegan"
     joint = True
@@ -119,7 +144,11 @@ class StyleGANDecoder(Decoder):
     def __init__(self, spec: DecoderSpec, config: StyleGANConfig) -> None:
         super().__init__(spec, config)
         layers: list[nn.Module] = []
-        d = spec.latent_dim
+        a = config.appearance_dim
+        self.appearance = AppearanceEncoder(spec.num_cameras, a) if a else None
+        # the code used without a reference frame (and for ``appearance_dropout`` of training samples)
+        self.unknown_appearance = nn.Parameter(torch.zeros(a)) if a else None
+        d = spec.latent_dim + a
         for _ in range(config.mapping_layers):
             layers += [nn.Linear(d, config.style_dim), nn.LeakyReLU(0.2)]
             d = config.style_dim
@@ -153,34 +182,83 @@ class StyleGANDecoder(Decoder):
                              f"{(s.bev_classes, s.bev_size, s.bev_size)}")
         bev_target = bev_freq.clamp_min(1e-3).log()[None]
         # the heads' output at init is not zero: measure it on styles of random latents
-        z = torch.randn(64, s.latent_dim, generator=torch.Generator().manual_seed(0))
-        w = self.mapping(z.to(self.rgb_branch.prior.device))
+        z = torch.randn(64, 1, s.latent_dim, generator=torch.Generator().manual_seed(0))
+        w = self.styles(z.to(self.rgb_branch.prior.device))
         for branch, target in ((self.rgb_branch, rgb_target), (self.bev_branch, bev_target)):
             branch.prior.zero_()
             branch.prior.copy_(target.to(branch.prior) - branch(w)[-1].mean(0, keepdim=True))
         return True
 
-    def multiscale(self, z: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    def appearance_code(
+        self, reference: torch.Tensor | None, batch: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """(B, appearance_dim): the code of each reference frame, or the unknown-appearance code
+        without one; in training, ``appearance_dropout`` of the samples get the unknown code."""
+        unknown = self.unknown_appearance.expand(batch, -1)
+        if reference is None:
+            return unknown
+        s = self.spec
+        want = (batch, s.num_cameras, 3, s.image_height, s.image_width)
+        if tuple(reference.shape) != want:
+            raise ValueError(
+                f"stylegan: reference frame has shape {tuple(reference.shape)}, expected {want} "
+                "(one real camera frame per sequence, values in [0, 1])"
+            )
+        code = self.appearance(reference.to(unknown))
+        p = self.config.appearance_dropout
+        if self.training and p > 0:
+            drop = torch.rand(batch, generator=generator, device=code.device) < p
+            code = torch.where(drop[:, None], unknown, code)
+        return code
+
+    def styles(
+        self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """z (B, T, L) [and the reference frames (B, NCAM, 3, H, W)] → styles w (B·T, style_dim)."""
+        b, t = z.shape[:2]
+        x = z.flatten(0, 1)
+        if self.appearance is not None:
+            code = self.appearance_code(reference, b, generator)  # (B, A), the same for every frame
+            x = torch.cat([x, code[:, None].expand(b, t, -1).flatten(0, 1)], dim=-1)
+        return self.mapping(x)
+
+    def multiscale(
+        self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """z (B, T, L) → ([rgb (B·T, NCAM·3, h, w)], [bev logits (B·T, C, h, w)]) coarse to fine."""
-        w = self.mapping(z.flatten(0, 1))  # (B·T, style)
+        w = self.styles(z, reference, generator)  # (B·T, style)
         return self.rgb_branch(w), self.bev_branch(w)
 
-    def forward(self, z: torch.Tensor) -> DecodedFrames:
+    def forward(self, z: torch.Tensor, reference: torch.Tensor | None = None) -> DecodedFrames:
         b, t = z.shape[:2]
-        rgb, bev = self.multiscale(z)
+        rgb, bev = self.multiscale(z, reference)
         s = self.spec
         return DecodedFrames(
             rgb=rgb[-1].reshape(b, t, s.num_cameras, 3, s.image_height, s.image_width),
             bev_logits=bev[-1].reshape(b, t, s.bev_classes, s.bev_size, s.bev_size),
         )
 
+    @torch.no_grad()
+    def decode(self, z: torch.Tensor, reference: torch.Tensor | None = None, **options) -> DecodedFrames:
+        """Frames for z (B, T, L), rgb clamped to [0, 1]; ``reference`` (B, NCAM, 3, H, W): one real
+        camera frame per sequence whose appearance to render (``appearance_dim`` > 0; ignored
+        otherwise)."""
+        out = self.forward(z, reference)
+        return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
+
     def loss(
-        self, z: torch.Tensor, rgb: torch.Tensor, bev: torch.Tensor
+        self,
+        z: torch.Tensor,
+        rgb: torch.Tensor,
+        bev: torch.Tensor,
+        reference: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L2 on RGB (Gaussian likelihood) and cross-entropy on BEV (categorical), at the finest
-        ``loss_scales`` scales, coarser scales down-weighted by ``scale_decay`` each."""
+        ``loss_scales`` scales, coarser scales down-weighted by ``scale_decay`` each.
+        ``reference``/``generator``: the appearance frames and the appearance dropout's draws."""
         cfg = self.config
-        rgb_outs, bev_outs = self.multiscale(z)
+        rgb_outs, bev_outs = self.multiscale(z, reference, generator)
         rgb_target = rgb.flatten(0, 1).flatten(1, 2)  # (B·T, NCAM·3, H, W)
         bev_target = bev.flatten(0, 1)  # (B·T, Hb, Wb)
         l_rgb = z.new_zeros(())

@@ -121,6 +121,7 @@ class EpisodeWindowDataset(Dataset):
             k: str(self.root / manifest.shards[k]["file"]) for k in manifest.shards
         }
         self._windows = np.asarray(windows, dtype=np.int64).reshape(-1, 3)
+        self._drive_frames = {int(d["index"]): int(d["frames"]) for d in self.drives}
         self._handles: dict[int, h5py.File] = {}
         self._constants: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self._pid: int | None = None
@@ -164,6 +165,20 @@ class EpisodeWindowDataset(Dataset):
             "drive_index": torch.tensor(drive, dtype=torch.int64),
             "start": torch.tensor(start, dtype=torch.int64),
         }
+
+    def reference_frames(self, indices: Iterable[int], seed: int) -> torch.Tensor:
+        """One camera frame of each window's drive, at a random time of the whole drive (not only
+        the window's): (len(indices), NCAM, 3, H, W) float in [0, 1]. A decoder given it as an
+        appearance reference can learn the drive's weather and light from it, but not the layout
+        of the window's frames. ``seed`` makes the draw repeatable."""
+        rng = np.random.default_rng(seed)
+        frames = []
+        for i in indices:
+            shard, drive, _ = (int(v) for v in self._windows[int(i)])
+            t = int(rng.integers(0, self._drive_frames[drive]))
+            rgb = self._group(shard, drive)["rgb"][t].transpose(0, 3, 1, 2)  # (NCAM, 3, H, W)
+            frames.append(np.multiply(rgb, np.float32(1.0 / 255.0), dtype=np.float32))
+        return torch.from_numpy(np.stack(frames))
 
     def close(self) -> None:
         for f in self._handles.values():

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from wmgen.decoders.base import DecodedFrames, DecoderSpec
+from wmgen.decoders.base import DecodedFrames, DecoderSpec, accepts
 from wmgen.decoders.registry import build_decoder
 from wmgen.model.encoder import EncoderConfig, PerceptionEncoder
 from wmgen.model.policy import DrivingPolicy, PolicyConfig
@@ -307,7 +307,12 @@ class WorldModel(nn.Module):
         if lc.decode_frames is not None and lc.decode_frames < t_len:
             idx = torch.randperm(t_len, generator=generator, device=z.device)[: lc.decode_frames].sort().values
             z, rgb, bev = z[:, idx], rgb[:, idx], bev[:, idx]
-        total, terms = self.decoder.loss(z, rgb, bev)
+        kw = {}
+        if accepts(self.decoder.loss, "reference"):  # appearance from the window's first real frame
+            kw["reference"] = batch["rgb"][:, 0]
+        if accepts(self.decoder.loss, "generator"):
+            kw["generator"] = generator
+        total, terms = self.decoder.loss(z, rgb, bev, **kw)
         terms = dict(terms)
         terms["action"] = lc.action_weight * F.l1_loss(rollout.actions, batch["action"])
         total = total + terms["action"]

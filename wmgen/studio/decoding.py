@@ -16,13 +16,12 @@ decoders whose ``decode`` takes it (diffusion) and is ignored by the others.
 
 from __future__ import annotations
 
-import inspect
 import os
 from pathlib import Path
 
 import torch
 
-from wmgen.decoders.base import DecodedFrames, Decoder
+from wmgen.decoders.base import DecodedFrames, Decoder, accepts
 from wmgen.errors import WmgenError
 
 
@@ -99,34 +98,31 @@ def check_decoder_fits(decoder: Decoder, model, where: str = "the decoder") -> N
         )
 
 
-def _takes(decoder: Decoder, option: str) -> bool:
-    """Whether ``decoder.decode`` names ``option`` (the base's ``**options`` does not count)."""
-    try:
-        params = inspect.signature(decoder.decode).parameters
-    except (TypeError, ValueError):
-        return False
-    return option in params
-
-
 def decode_latents(
     decoder: Decoder,
     latents: torch.Tensor,
     steps: int | None = None,
     generator: torch.Generator | None = None,
+    reference: torch.Tensor | None = None,
 ) -> DecodedFrames:
     """Decode z (B, T, L) → ``DecodedFrames`` (rgb in [0, 1]). ``steps`` (sampling steps) and
     ``generator`` (a seeded torch.Generator, for repeatable samples) reach only decoders whose
-    ``decode`` takes them (diffusion); deterministic decoders ignore them."""
+    ``decode`` takes them (diffusion); deterministic decoders ignore them. ``reference`` (B,
+    NCAM, 3, H, W) in [0, 1], or (NCAM, 3, H, W) for B = 1: a real camera frame of each
+    sequence's drive whose appearance to render, for decoders that take one (StyleGAN with
+    ``appearance_dim`` > 0); others ignore it."""
     if latents.ndim != 3 or latents.shape[-1] != decoder.spec.latent_dim:
         raise WmgenError(
             f"latents have shape {tuple(latents.shape)}, the decoder expects (B, T, "
             f"{decoder.spec.latent_dim})"
         )
     options: dict = {}
-    if steps is not None and _takes(decoder, "steps"):
+    if steps is not None and accepts(decoder.decode, "steps"):
         options["steps"] = int(steps)
-    if generator is not None and _takes(decoder, "generator"):
+    if generator is not None and accepts(decoder.decode, "generator"):
         options["generator"] = generator
+    if reference is not None and accepts(decoder.decode, "reference"):
+        options["reference"] = reference[None] if reference.ndim == 4 else reference
     with torch.no_grad():
         out = decoder.decode(latents, **options)
     return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
