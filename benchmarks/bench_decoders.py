@@ -21,7 +21,10 @@ the training drives of the same scenario and appearance (what a decoder would dr
 only those two labels; the appearance — clear, overcast, dusk, haze — sets the colours of most
 pixels).
 Decoders: ``stylegan`` = the checkpoint's jointly trained decoder; ``diffusion`` = a folder
-written by ``wmgen train-decoder`` (``--diffusion``).
+written by ``wmgen train-decoder`` (``--diffusion``). Every decoder is given the drive's first
+real frame as its appearance reference (``wmgen decode`` does the same); one that uses it
+(``Decoder.uses_reference``: StyleGAN with ``appearance_dim`` > 0, diffusion) is also scored
+without it, on the latent alone, as a second row.
 
 Targets from the issue (a benchmark, not a test): StyleGAN PSNR >= 25 dB and BEV mIoU
 >= 0.8 on held-out episodes.
@@ -43,7 +46,7 @@ from wmgen.fileio import write_results
 from wmgen.sim.camera import bev_cells_in_view
 from wmgen.sim.config import BEV_CLASSES, SensorConfig
 from wmgen.studio.decode import parse_episode_ids
-from wmgen.studio.decoding import decode_latents, resolve_decoder
+from wmgen.studio.decoding import decode_latents, reference_frame, resolve_decoder
 from wmgen.studio.episodes import check_model_shapes, check_sensors, load_recorded, recorded_drives
 from wmgen.studio.imagine import warm_up
 from wmgen.studio.quality import bev_iou, mean_metrics, reconstruction_metrics
@@ -55,11 +58,12 @@ TARGETS = {"psnr_db": 25.0, "bev_miou": 0.8}  # for stylegan, from the issue
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def decode_timed(decoder, latents: torch.Tensor, steps: int | None) -> tuple:
-    decode_latents(decoder, latents[:, :2], steps)  # untimed: first-call allocations
+def decode_timed(decoder, latents: torch.Tensor, steps: int | None, reference: torch.Tensor | None) -> tuple:
+    decode_latents(decoder, latents[:, :2], steps, reference=reference)  # untimed: first-call allocations
     t0 = time.perf_counter()
-    out = decode_latents(decoder, latents, steps, generator=torch.Generator().manual_seed(0))
+    out = decode_latents(decoder, latents, steps, generator=torch.Generator().manual_seed(0), reference=reference)
     return out, time.perf_counter() - t0
+
 
 
 def _frame_stats(rgb: np.ndarray, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +124,12 @@ def bench(args: argparse.Namespace) -> dict:
     ids = parse_episode_ids(args.episodes) or tuple(
         int(d["index"]) for d in recorded_drives(args.data)
     )
-    rows: dict[str, list[dict]] = {name: [] for name in decoders}
+    # (row, decoder name, whether it is given the drive's first frame as appearance reference): a
+    # decoder that uses the reference is scored with it and, as its own row, on the latent alone
+    runs = [(name, name, True) for name in decoders]
+    runs += [(f"{name}, latent only (no reference frame)", name, False)
+             for name, d in decoders.items() if d.uses_reference]
+    rows: dict[str, list[dict]] = {row: [] for row, _, _ in runs}
     sums = training_frame_sums(args.reference_data) if args.reference_data else None
     constant = mean_frame(sums) if sums else None
     groups = {key: mean_frame(sums, [key]) for key in sums} if sums else {}
@@ -134,9 +143,10 @@ def bench(args: argparse.Namespace) -> dict:
         n = ep.frames if args.frames is None else min(args.frames, ep.frames)
         with torch.no_grad():
             latents = warm_up(model, ep, n).latents  # (1, n, L)
-        for name, decoder in decoders.items():
+        for name, dec_name, with_reference in runs:
             out, seconds = decode_timed(
-                decoder, latents, args.steps_diffusion if name == "diffusion" else None
+                decoders[dec_name], latents, args.steps_diffusion if dec_name == "diffusion" else None,
+                reference_frame(ep.rgb[0]) if with_reference else None,
             )
             rgb = out.rgb[0].permute(0, 1, 3, 4, 2).numpy()  # (n, NCAM, H, W, 3)
             m = reconstruction_metrics(ep.rgb[:n], rgb, ep.bev[:n], out.bev[0].numpy(), BEV_CLASSES)

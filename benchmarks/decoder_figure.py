@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from wmgen.sim.bev import colorize_bev
-from wmgen.studio.decoding import decode_latents, resolve_decoder
+from wmgen.studio.decoding import decode_latents, reference_frame, resolve_decoder
 from wmgen.studio.episodes import check_model_shapes, check_sensors, load_recorded
 from wmgen.studio.imagine import warm_up
 from wmgen.studio.render import put_text, to_uint8, upscale
@@ -55,7 +55,9 @@ def figure(args: argparse.Namespace) -> np.ndarray:
     torch.manual_seed(0)
     with torch.no_grad():
         latents = warm_up(model, ep, max(frames) + 1).latents  # (1, n, L)
-        decoded = {name: decode_latents(d, latents, steps=args.steps_diffusion) for name, d in decoders.items()}
+        ref = reference_frame(ep.rgb[0])  # the appearance reference of decoders that take one
+        decoded = {name: decode_latents(d, latents, steps=args.steps_diffusion, reference=ref)
+                   for name, d in decoders.items()}
     rows = [[_tile(ep.rgb[f, 0], "real camera") for f in frames]]
     for name, out in decoded.items():
         rows.append([_tile(out.rgb[0, f, 0].permute(1, 2, 0).numpy(), f"decoded RGB ({name})") for f in frames])

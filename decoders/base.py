@@ -81,6 +81,12 @@ class Decoder(nn.Module):
         return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
 
     @property
+    def uses_reference(self) -> bool:
+        """Whether a ``reference`` frame given to ``decode`` changes what it draws (the decoder's
+        appearance comes partly from it). Default: it takes none."""
+        return False
+
+    @property
     def uses_data_statistics(self) -> bool:
         """Whether ``init_from_data`` wants the training data's statistics before the first step."""
         return False

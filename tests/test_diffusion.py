@@ -116,6 +116,34 @@ def test_autoregressive_decode_beyond_one_clip(decoder, monkeypatch):
     assert torch.equal(x1[:, :2], ctx) and not torch.allclose(x1[:, 2], x2[:, 2])
 
 
+def test_a_reference_frame_is_the_first_clips_context(decoder, monkeypatch):
+    """``decode(z, reference=frame)``: the VAE latents of the real frame are the context the first
+    clip continues from (conditioned on z_0), and are not among the T frames returned."""
+    from wmgen.decoders.diffusion.vae import encode_frames
+
+    calls = []
+    original = decoder.sample_clip
+
+    def spy(tokens, maps, context, steps, generator):
+        calls.append((tokens.shape[1], None if context is None else context.clone()))
+        return original(tokens, maps, context, steps, generator)
+
+    monkeypatch.setattr(decoder, "sample_clip", spy)
+    z, rgb, _ = _data(b=1, t=5)
+    ref = rgb[:, 0]  # (B, NCAM, 3, H, W)
+    out = decoder.decode(z, steps=2, generator=torch.Generator().manual_seed(0), reference=ref)
+    assert out.rgb.shape[:2] == (1, 5) and decoder.uses_reference
+    # clip 4, context 2: the reference + 3 new frames, then 2 context + 2 new
+    assert [(f, None if c is None else c.shape[1]) for f, c in calls] == [(4, 1), (4, 2)]
+    with torch.no_grad():
+        want = encode_frames(decoder.vae, ref.flatten(0, 1))
+    assert torch.allclose(calls[0][1][:, 0], want)
+    alone = decoder.decode(z, steps=2, generator=torch.Generator().manual_seed(0))
+    assert not torch.allclose(alone.rgb, out.rgb)
+    with pytest.raises(ValueError, match="reference frame has shape"):
+        decoder.decode(z, steps=2, reference=ref[0])
+
+
 def test_stream_decodes_one_frame_at_a_time(decoder):
     z, _, _ = _data(b=1, t=5)
     stream = decoder.stream(steps=2, generator=torch.Generator().manual_seed(3))

@@ -329,7 +329,7 @@ class ViewerSession:
             z = torch.stack([r.latent[0] for r in st.steps[max(0, i - context + 1) : i + 1]])[
                 None
             ]  # (1, k, L)
-            out = _decode(decoder, z, steps)
+            out = _decode(decoder, z, steps, st.episode.rgb[0])
             rgb = (
                 (out.rgb[0, -1].permute(0, 2, 3, 1).clamp(0, 1) * 255)
                 .round()
@@ -426,8 +426,9 @@ def _copy_record(rec: StepRecord) -> StepRecord:
     return replace(rec)
 
 
-def _decode(decoder, z: torch.Tensor, steps: int | None):
-    """Decode z (1, k, L) with the studio's decoding helper (steps only for diffusion)."""
-    from wmgen.studio.decoding import decode_latents
+def _decode(decoder, z: torch.Tensor, steps: int | None, reference: np.ndarray):
+    """Decode z (1, k, L) with the studio's decoding helper (steps only for diffusion;
+    ``reference``, the episode's first real camera frame, for decoders with an appearance code)."""
+    from wmgen.studio.decoding import decode_latents, reference_frame
 
-    return decode_latents(decoder, z, steps=steps)
+    return decode_latents(decoder, z, steps=steps, reference=reference_frame(reference))

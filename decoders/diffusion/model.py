@@ -281,17 +281,27 @@ class DiffusionDecoder(Decoder):
             x[:, :c] = context
         return x
 
+    @property
+    def uses_reference(self) -> bool:
+        return True  # it continues from the reference frame (``sample_latents``)
+
     def sample_latents(
-        self, z: torch.Tensor, steps: int, generator: torch.Generator
+        self, z: torch.Tensor, steps: int, generator: torch.Generator, reference: torch.Tensor | None = None
     ) -> torch.Tensor:
         """z (B, T, L) -> latents (B·NCAM, T, C, h, w), autoregressively: windows of
         ``clip_frames``, each after the first starting with the last ``context_frames``
-        generated frames as context (stride clip_frames - context_frames)."""
+        generated frames as context (stride clip_frames - context_frames). ``reference``
+        (B·NCAM, C, h, w), the VAE latents of a real frame: the first clip continues from it as
+        from a generated frame before frame 0 (conditioned on z_0), so the frames take up its
+        appearance; it is not returned."""
         cfg = self.config
+        if reference is not None:
+            z = torch.cat([z[:, :1], z], 1)
         t_len = z.shape[1]
         tokens, maps = self.conditioning(z)  # (N, T, D), (N, T, Cc, h, w)
-        out: list[torch.Tensor] = []  # generated latents, frame by frame (N, C, h, w)
-        done, c = 0, 0
+        out: list[torch.Tensor] = [] if reference is None else [reference]  # latents frame by frame (N, C, h, w)
+        first = done = len(out)
+        c = min(cfg.context_frames, done)
         while done < t_len:
             new = min(cfg.clip_frames - c, t_len - done)
             sl = slice(done - c, done + new)  # context frames then new frames
@@ -300,7 +310,7 @@ class DiffusionDecoder(Decoder):
             out.extend(clip[:, c:].unbind(1))
             done += new
             c = min(cfg.context_frames, done)
-        return torch.stack(out, 1)
+        return torch.stack(out[first:], 1)
 
     def render(self, latents: torch.Tensor, batch: int) -> torch.Tensor:
         """Latents (B·NCAM, T, C, h, w) -> rgb (B, T, NCAM, 3, H, W) (not clamped)."""
@@ -310,9 +320,14 @@ class DiffusionDecoder(Decoder):
         return rgb.reshape(batch, ncam, t, *rgb.shape[1:]).transpose(1, 2)
 
     def forward(
-        self, z: torch.Tensor, steps: int | None = None, generator: torch.Generator | None = None
+        self,
+        z: torch.Tensor,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        reference: torch.Tensor | None = None,
     ) -> DecodedFrames:
-        """Sampled frames for z (B, T, L); rgb not clamped (``decode`` clamps)."""
+        """Sampled frames for z (B, T, L); rgb not clamped (``decode`` clamps). ``reference``
+        (B, NCAM, 3, H, W) in [0, 1]: a real frame to continue from (see ``sample_latents``)."""
         if z.ndim != 3 or z.shape[1] < 1 or z.shape[2] != self.spec.latent_dim:
             raise ValueError(
                 f"diffusion decoder: z must be (B, T >= 1, {self.spec.latent_dim}), got {tuple(z.shape)}"
@@ -320,7 +335,16 @@ class DiffusionDecoder(Decoder):
         steps = self.config.default_steps if steps is None else int(steps)
         if steps < 1:
             raise ValueError(f"diffusion decoder: steps must be >= 1, got {steps}")
-        lat = self.sample_latents(z, steps, _generator(generator))
+        ref = None
+        if reference is not None:
+            s = self.spec
+            want = (z.shape[0], s.num_cameras, 3, s.image_height, s.image_width)
+            if tuple(reference.shape) != want:
+                raise ValueError(
+                    f"diffusion decoder: reference frame has shape {tuple(reference.shape)}, expected {want}"
+                )
+            ref = encode_frames(self.vae, reference.flatten(0, 1).to(z))  # (B·NCAM, C, h, w)
+        lat = self.sample_latents(z, steps, _generator(generator), ref)
         bev = self.bev_head(z.flatten(0, 1))
         return DecodedFrames(
             self.render(lat, z.shape[0]), bev.reshape(*z.shape[:2], *bev.shape[1:])
@@ -332,14 +356,16 @@ class DiffusionDecoder(Decoder):
         z: torch.Tensor,
         steps: int | None = None,
         generator: torch.Generator | None = None,
+        reference: torch.Tensor | None = None,
         **options: Any,
     ) -> DecodedFrames:
-        """Inference: frames for z (B, T, L), any T; rgb clamped to [0, 1]."""
+        """Inference: frames for z (B, T, L), any T; rgb clamped to [0, 1]. ``reference`` (B,
+        NCAM, 3, H, W) in [0, 1]: one real frame of the drive whose appearance to continue."""
         if options:
             raise ValueError(
-                f"diffusion decoder: unknown decode options {sorted(options)} (it takes steps, generator)"
+                f"diffusion decoder: unknown decode options {sorted(options)} (it takes steps, generator, reference)"
             )
-        out = self.forward(z, steps=steps, generator=generator)
+        out = self.forward(z, steps=steps, generator=generator, reference=reference)
         return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
 
     def stream(

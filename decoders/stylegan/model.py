@@ -165,6 +165,10 @@ class StyleGANDecoder(Decoder):
         self.register_buffer("bev_weights", torch.tensor(weights, dtype=torch.float32), persistent=False)
 
     @property
+    def uses_reference(self) -> bool:
+        return self.appearance is not None
+
+    @property
     def uses_data_statistics(self) -> bool:
         return self.config.data_prior
 
@@ -190,10 +194,12 @@ class StyleGANDecoder(Decoder):
         return True
 
     def appearance_code(
-        self, reference: torch.Tensor | None, batch: int, generator: torch.Generator | None = None
+        self, reference: torch.Tensor | None, batch: int, generator: torch.Generator | None = None,
+        dropout: bool = False,
     ) -> torch.Tensor:
         """(B, appearance_dim): the code of each reference frame, or the unknown-appearance code
-        without one; in training, ``appearance_dropout`` of the samples get the unknown code."""
+        without one; with ``dropout`` (the training loss), ``appearance_dropout`` of the samples
+        get the unknown code."""
         unknown = self.unknown_appearance.expand(batch, -1)
         if reference is None:
             return unknown
@@ -206,27 +212,29 @@ class StyleGANDecoder(Decoder):
             )
         code = self.appearance(reference.to(unknown))
         p = self.config.appearance_dropout
-        if self.training and p > 0:
+        if dropout and p > 0:
             drop = torch.rand(batch, generator=generator, device=code.device) < p
             code = torch.where(drop[:, None], unknown, code)
         return code
 
     def styles(
-        self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None
+        self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None,
+        dropout: bool = False,
     ) -> torch.Tensor:
         """z (B, T, L) [and the reference frames (B, NCAM, 3, H, W)] → styles w (B·T, style_dim)."""
         b, t = z.shape[:2]
         x = z.flatten(0, 1)
         if self.appearance is not None:
-            code = self.appearance_code(reference, b, generator)  # (B, A), the same for every frame
+            code = self.appearance_code(reference, b, generator, dropout)  # (B, A), the same for every frame
             x = torch.cat([x, code[:, None].expand(b, t, -1).flatten(0, 1)], dim=-1)
         return self.mapping(x)
 
     def multiscale(
-        self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None
+        self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None,
+        dropout: bool = False,
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """z (B, T, L) → ([rgb (B·T, NCAM·3, h, w)], [bev logits (B·T, C, h, w)]) coarse to fine."""
-        w = self.styles(z, reference, generator)  # (B·T, style)
+        w = self.styles(z, reference, generator, dropout)  # (B·T, style)
         return self.rgb_branch(w), self.bev_branch(w)
 
     def forward(self, z: torch.Tensor, reference: torch.Tensor | None = None) -> DecodedFrames:
@@ -258,7 +266,7 @@ class StyleGANDecoder(Decoder):
         ``loss_scales`` scales, coarser scales down-weighted by ``scale_decay`` each.
         ``reference``/``generator``: the appearance frames and the appearance dropout's draws."""
         cfg = self.config
-        rgb_outs, bev_outs = self.multiscale(z, reference, generator)
+        rgb_outs, bev_outs = self.multiscale(z, reference, generator, dropout=True)
         rgb_target = rgb.flatten(0, 1).flatten(1, 2)  # (B·T, NCAM·3, H, W)
         bev_target = bev.flatten(0, 1)  # (B·T, Hb, Wb)
         l_rgb = z.new_zeros(())

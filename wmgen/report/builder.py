@@ -108,7 +108,7 @@ def _view(ctx: Context, ep, heldout: bool):
     if rollout.prior is not None:
         with torch.no_grad():
             kl = gaussian_kl(rollout.posterior, rollout.prior)[0].numpy().astype(np.float64)  # (T,)
-    dec = core.decode_latents(ctx.decoder, rollout.latents)
+    dec = core.decode_latents(ctx.decoder, rollout.latents, reference=core.reference_frame(ep.rgb[0]))
     name = f"{ep.scenario} s{ep.seed} {ep.appearance}"
     return EpisodeView(ep=ep, name=name, heldout_appearance=heldout, rollout=rollout, kl=kl,
                        dec_rgb=to_uint8_images(dec.rgb[0, :, 0].numpy()), dec_bev=dec.bev[0].numpy())

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wmgen.studio.decoding import decode_latents, resolve_decoder  # noqa: F401
+from wmgen.studio.decoding import decode_latents, reference_frame, resolve_decoder  # noqa: F401
 from wmgen.studio.episodes import (  # noqa: F401
     RealEpisode,
     check_model_shapes,

@@ -67,7 +67,7 @@ def _imagine(ctx, view, t: int, push: str) -> dict:
     from wmgen.report.media import to_uint8_images
 
     rollout = core.imagine(ctx.model, _state_after(view, t), ctx.cfg.horizon, core.PUSH_SCRIPTS[push])
-    dec = core.decode_latents(ctx.decoder, rollout.latents)
+    dec = core.decode_latents(ctx.decoder, rollout.latents, reference=core.reference_frame(view.ep.rgb[0]))
     bev = dec.bev[0].numpy()  # (H, Hb, Wb)
     res, ego_row = ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row
     footprint = analysis.ego_footprint(view.ep.bev[t])

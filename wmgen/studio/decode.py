@@ -37,7 +37,7 @@ from wmgen.fileio import atomic_write_json
 from wmgen.sim.config import BEV_CLASSES
 from wmgen.sim.disturbance import MAX_STEERING_DEG
 from wmgen.studio import render
-from wmgen.studio.decoding import decode_latents, resolve_decoder
+from wmgen.studio.decoding import decode_latents, reference_frame, resolve_decoder
 from wmgen.studio.episodes import (
     RealEpisode,
     check_model_shapes,
@@ -167,10 +167,12 @@ class _Renderer:
     def __init__(self, cfg: DecodeConfig, model, decoder, scripts: list[ActionScript]) -> None:
         self.cfg, self.model, self.decoder, self.scripts = cfg, model, decoder, scripts
 
-    def decode(self, latents: torch.Tensor):
-        # a fixed seed per render: sampling decoders give the same video on every run
+    def decode(self, latents: torch.Tensor, ep: RealEpisode):
+        # a fixed seed per render: sampling decoders give the same video on every run; the
+        # render's first real frame is the appearance reference of decoders that take one
         gen = torch.Generator().manual_seed(0)
-        return decode_latents(self.decoder, latents, steps=self.cfg.steps_diffusion, generator=gen)
+        ref = reference_frame(ep.rgb[self.cfg.start])
+        return decode_latents(self.decoder, latents, steps=self.cfg.steps_diffusion, generator=gen, reference=ref)
 
     def panel(self, **kw) -> np.ndarray:
         return render.frame_panel(decoder_name=self.cfg.decoder, size=self.cfg.size, **kw)
@@ -180,7 +182,7 @@ class _Renderer:
         n = ep.frames - start if cfg.frames is None else min(cfg.frames, ep.frames - start)
         rollout = warm_up(self.model, ep, n, start)
         t0 = time.perf_counter()
-        dec = self.decode(rollout.latents)
+        dec = self.decode(rollout.latents, ep)
         fps = n / max(time.perf_counter() - t0, 1e-9)
         rgb, bev = _hwc(dec.rgb), dec.bev[0].cpu().numpy()
         s = slice(start, start + n)
@@ -225,7 +227,7 @@ class _Renderer:
             )
         warm = warm_up(self.model, ep, w, start)
         im = imagine(self.model, warm.final, cfg.horizon, script)
-        dec = self.decode(torch.cat([warm.latents, im.latents], dim=1))
+        dec = self.decode(torch.cat([warm.latents, im.latents], dim=1), ep)
         rgb, bev = _hwc(dec.rgb), dec.bev[0].cpu().numpy()
         panels, cols, steps = [], [], []
         picks = {w - 1} | {w + k for k in _pick(cfg.horizon, max(1, cfg.grid_frames - 1))}

@@ -9,9 +9,11 @@
   (its latent size and output geometry must match);
 * a post-hoc decoder (e.g. ``diffusion``) without a folder is an error naming the flag.
 
-``decode_latents(decoder, latents, steps)`` returns ``DecodedFrames`` (rgb (B, T, NCAM,
-3, H, W) in [0, 1], bev_logits (B, T, C, Hb, Wb)); ``steps`` (sampling steps) reaches
-decoders whose ``decode`` takes it (diffusion) and is ignored by the others.
+``decode_latents(decoder, latents, steps, reference=...)`` returns ``DecodedFrames`` (rgb
+(B, T, NCAM, 3, H, W) in [0, 1], bev_logits (B, T, C, Hb, Wb)); ``steps`` (sampling steps)
+reaches decoders whose ``decode`` takes it (diffusion) and is ignored by the others;
+``reference`` (``reference_frame(episode.rgb[t0])``: the first real frame of the render)
+gives decoders with an appearance code the drive's weather and light.
 """
 
 from __future__ import annotations
@@ -96,6 +98,15 @@ def check_decoder_fits(decoder: Decoder, model, where: str = "the decoder") -> N
             f"{where}: decoder output (cameras, H, W, BEV size, classes) = {got}, the world model "
             f"is built for {want}; retrain the decoder on this checkpoint"
         )
+
+
+def reference_frame(rgb) -> torch.Tensor:
+    """A recorded camera frame (NCAM, H, W, 3) uint8, as episodes hold them, → the ``reference``
+    that ``decode_latents`` takes: (NCAM, 3, H, W) float in [0, 1]."""
+    frame = torch.as_tensor(rgb)
+    if frame.ndim != 4 or frame.shape[-1] != 3:
+        raise ValueError(f"reference_frame: expected (NCAM, H, W, 3) uint8, got shape {tuple(frame.shape)}")
+    return frame.permute(0, 3, 1, 2).float() / 255.0
 
 
 def decode_latents(
