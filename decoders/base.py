@@ -20,8 +20,9 @@ inside ``forward``); ``bev_logits`` are unnormalised class scores.
 from __future__ import annotations
 
 import inspect
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import torch
 from torch import nn

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from wmgen.decoders import DecoderSpec, build_decoder, load_decoder, save_decoder
 
 from wmgen.cli import main
-from wmgen.decoders import DecoderSpec, build_decoder, load_decoder, save_decoder
 
 SPEC = DecoderSpec(latent_dim=8, num_cameras=1, image_height=16, image_width=16, bev_size=8, bev_classes=5)
 SMALL = {"style_dim": 16, "base_channels": 16, "min_channels": 8, "equalized_lr": False}
@@ -141,6 +141,7 @@ def test_decode_gives_the_decoder_the_renders_first_real_frame(
     """`wmgen decode` passes the first real frame of the render (``--start``) as the reference,
     for the reconstruction and for imagination; decoders without a reference keyword get none."""
     from wmgen.decoders.stylegan.model import StyleGANDecoder
+
     from wmgen.studio.decoding import decode_latents, reference_frame
     from wmgen.studio.episodes import load_recorded
 
