@@ -192,3 +192,29 @@ def test_bench_decoders_scores_an_appearance_decoder_with_and_without_its_refere
     with_ref, without = (np.mean([e["psnr_db"] for e in res["decoders"][k]["episodes"]]) for k in ("stylegan", alone))
     assert with_ref != without  # the two rows decode differently
     assert "targets" in res["decoders"]["stylegan"] and alone in bench.markdown(res)
+
+
+def test_joint_training_hands_the_decoder_the_windows_first_frame(tiny_dataset, tmp_path, monkeypatch):
+    """Inside the ELBO (``wmgen train``) a StyleGAN with an appearance code gets each window's first
+    real frame as its reference, and the checkpoint keeps the code."""
+    from wmgen.decoders.stylegan.model import StyleGANDecoder
+    from wmgen.training.checkpoint import load_model
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    seen = []
+    original = StyleGANDecoder.loss
+
+    def recording(self, z, rgb, bev, reference=None, generator=None):
+        seen.append((reference, rgb))
+        return original(self, z, rgb, bev, reference=reference, generator=generator)
+
+    monkeypatch.setattr(StyleGANDecoder, "loss", recording)
+    run = tmp_path / "joint"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny", steps=1, batch_size=1, window=4,
+                      progress=False, model_overrides={"decoder_config.appearance_dim": 4}))
+    assert seen and all(ref is not None and ref.shape == (1, 1, 3, 32, 32) for ref, _ in seen)
+    # the tiny preset decodes every frame of a 4-frame window, so the first one is rgb[:, 0]
+    assert all(rgb.shape[1] == 4 and torch.equal(ref, rgb[:, 0]) for ref, rgb in seen)
+    model, _ = load_model(run)
+    assert model.decoder.config.appearance_dim == 4 and model.decoder.uses_reference

@@ -43,8 +43,8 @@ class StyleGANConfig:
     # light of a drive (the policy does not need them; the shipped latent names the appearance of
     # 44 % of held-out frames), so a decoder of the latent alone paints the wrong sky. With
     # ``appearance_dim`` > 0 a small convolutional encoder reads ONE real camera frame of the same
-    # drive (the first frame of a render; in training a random frame of the window's drive, so it
-    # cannot carry the window's layout), pools it over the whole image to ``appearance_dim``
+    # drive (the first frame of a render; in post-hoc training a random frame of the window's drive,
+    # so it cannot carry the window's layout; in joint training the window's first frame), pools it over the whole image to ``appearance_dim``
     # numbers and feeds them to the mapping network beside z. Without a reference a learned
     # "unknown appearance" code is used; ``appearance_dropout`` of the training samples get it,
     # so the decoder also renders from the latent alone. 0 (off) is the default so that
