@@ -140,6 +140,11 @@ def test_a_reference_frame_is_the_first_clips_context(decoder, monkeypatch):
     assert torch.allclose(calls[0][1][:, 0], want)
     alone = decoder.decode(z, steps=2, generator=torch.Generator().manual_seed(0))
     assert not torch.allclose(alone.rgb, out.rgb)
+    # the one-frame-at-a-time stream starts from the same context
+    calls.clear()
+    stream = decoder.stream(steps=2, generator=torch.Generator().manual_seed(0), reference=ref)
+    assert stream.push(z[:, 0]).rgb.shape == (1, 1, 2, 3, 32, 32)
+    assert calls[0][0] == 2 and torch.allclose(calls[0][1][:, 0], want)
     with pytest.raises(ValueError, match="reference frame has shape"):
         decoder.decode(z, steps=2, reference=ref[0])
 

@@ -285,6 +285,16 @@ class DiffusionDecoder(Decoder):
     def uses_reference(self) -> bool:
         return True  # it continues from the reference frame (``sample_latents``)
 
+    def reference_latents(self, reference: torch.Tensor, batch: int) -> torch.Tensor:
+        """A real frame per sequence (B, NCAM, 3, H, W) in [0, 1] -> its VAE latents (B·NCAM, C, h, w)."""
+        s = self.spec
+        want = (batch, s.num_cameras, 3, s.image_height, s.image_width)
+        if tuple(reference.shape) != want:
+            raise ValueError(
+                f"diffusion decoder: reference frame has shape {tuple(reference.shape)}, expected {want}"
+            )
+        return encode_frames(self.vae, reference.flatten(0, 1).float())
+
     def sample_latents(
         self, z: torch.Tensor, steps: int, generator: torch.Generator, reference: torch.Tensor | None = None
     ) -> torch.Tensor:
@@ -335,15 +345,7 @@ class DiffusionDecoder(Decoder):
         steps = self.config.default_steps if steps is None else int(steps)
         if steps < 1:
             raise ValueError(f"diffusion decoder: steps must be >= 1, got {steps}")
-        ref = None
-        if reference is not None:
-            s = self.spec
-            want = (z.shape[0], s.num_cameras, 3, s.image_height, s.image_width)
-            if tuple(reference.shape) != want:
-                raise ValueError(
-                    f"diffusion decoder: reference frame has shape {tuple(reference.shape)}, expected {want}"
-                )
-            ref = encode_frames(self.vae, reference.flatten(0, 1).to(z))  # (B·NCAM, C, h, w)
+        ref = None if reference is None else self.reference_latents(reference, z.shape[0]).to(z)
         lat = self.sample_latents(z, steps, _generator(generator), ref)
         bev = self.bev_head(z.flatten(0, 1))
         return DecodedFrames(
@@ -369,30 +371,43 @@ class DiffusionDecoder(Decoder):
         return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
 
     def stream(
-        self, steps: int | None = None, generator: torch.Generator | None = None
+        self,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        reference: torch.Tensor | None = None,
     ) -> DiffusionStream:
-        return DiffusionStream(self, steps, generator)
+        return DiffusionStream(self, steps, generator, reference)
 
 
 class DiffusionStream:
     """Incremental decoding, one frame per ``push(z_t)`` (z_t (B, L)), each conditioned on the
     stream's previous ``context_frames`` frames. ``fork()`` branches (copies the context and
     the generator state). Frames match what the training distribution covers (clips of
-    c + 1 frames with c <= context_frames context), not bit-identical to ``decode``."""
+    c + 1 frames with c <= context_frames context), not bit-identical to ``decode``. With a
+    ``reference`` frame (B, NCAM, 3, H, W) the first push continues from it, as ``decode`` does."""
 
     def __init__(
-        self, decoder: DiffusionDecoder, steps: int | None, generator: torch.Generator | None
+        self,
+        decoder: DiffusionDecoder,
+        steps: int | None,
+        generator: torch.Generator | None,
+        reference: torch.Tensor | None = None,
     ) -> None:
         self.decoder = decoder
         self.steps = decoder.config.default_steps if steps is None else int(steps)
         self.generator = _generator(generator)
         self.z_ctx: torch.Tensor | None = None  # (B, c, L)
         self.lat_ctx: torch.Tensor | None = None  # (B·NCAM, c, C, h, w)
+        if reference is not None:
+            with torch.no_grad():
+                self.lat_ctx = decoder.reference_latents(reference, reference.shape[0])[:, None]
 
     @torch.no_grad()
     def push(self, z_t: torch.Tensor) -> DecodedFrames:
         dec, keep = self.decoder, self.decoder.config.context_frames
         z_new = z_t[:, None]  # (B, 1, L)
+        if self.z_ctx is None and self.lat_ctx is not None:  # the reference, conditioned like z_0
+            self.z_ctx = z_new
         z_clip = z_new if self.z_ctx is None else torch.cat([self.z_ctx, z_new], 1)
         tokens, maps = dec.conditioning(z_clip)
         lat = dec.sample_clip(
