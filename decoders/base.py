@@ -19,6 +19,7 @@ inside ``forward``); ``bev_logits`` are unnormalised class scores.
 
 from __future__ import annotations
 
+import functools
 import inspect
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -103,9 +104,15 @@ class Decoder(nn.Module):
 
 def accepts(method: Callable, option: str) -> bool:
     """Whether a decoder's ``decode``/``loss`` names the keyword ``option`` (e.g. ``steps``,
-    ``generator``, ``reference``); a bare ``**options`` does not count."""
+    ``generator``, ``reference``); a bare ``**options`` does not count. Cached per function
+    (the world model asks every training step)."""
+    return _names(getattr(method, "__func__", method), option)
+
+
+@functools.lru_cache(maxsize=256)
+def _names(function: Callable, option: str) -> bool:
     try:
-        return option in inspect.signature(method).parameters
+        return option in inspect.signature(function).parameters
     except (TypeError, ValueError):
         return False
 
