@@ -88,6 +88,16 @@ class Decoder(nn.Module):
         appearance comes partly from it). Default: it takes none."""
         return False
 
+    def check_reference(self, reference: torch.Tensor, batch: int) -> None:
+        """ValueError unless ``reference`` is one camera frame per sequence, (batch, NCAM, 3, H, W)."""
+        s = self.spec
+        want = (batch, s.num_cameras, 3, s.image_height, s.image_width)
+        if tuple(reference.shape) != want:
+            raise ValueError(
+                f"{self.name}: reference frame has shape {tuple(reference.shape)}, expected {want} "
+                "(one real camera frame per sequence, values in [0, 1])"
+            )
+
     @property
     def uses_data_statistics(self) -> bool:
         """Whether ``init_from_data`` wants the training data's statistics before the first step."""

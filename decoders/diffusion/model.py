@@ -287,12 +287,7 @@ class DiffusionDecoder(Decoder):
 
     def reference_latents(self, reference: torch.Tensor, batch: int) -> torch.Tensor:
         """A real frame per sequence (B, NCAM, 3, H, W) in [0, 1] -> its VAE latents (B·NCAM, C, h, w)."""
-        s = self.spec
-        want = (batch, s.num_cameras, 3, s.image_height, s.image_width)
-        if tuple(reference.shape) != want:
-            raise ValueError(
-                f"diffusion decoder: reference frame has shape {tuple(reference.shape)}, expected {want}"
-            )
+        self.check_reference(reference, batch)
         return encode_frames(self.vae, reference.flatten(0, 1).float())
 
     def sample_latents(

@@ -203,13 +203,7 @@ class StyleGANDecoder(Decoder):
         unknown = self.unknown_appearance.expand(batch, -1)
         if reference is None:
             return unknown
-        s = self.spec
-        want = (batch, s.num_cameras, 3, s.image_height, s.image_width)
-        if tuple(reference.shape) != want:
-            raise ValueError(
-                f"stylegan: reference frame has shape {tuple(reference.shape)}, expected {want} "
-                "(one real camera frame per sequence, values in [0, 1])"
-            )
+        self.check_reference(reference, batch)
         code = self.appearance(reference.to(unknown))
         p = self.config.appearance_dropout
         if dropout and p > 0:
