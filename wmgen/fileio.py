@@ -37,6 +37,34 @@ def atomic_write_json(path: str | os.PathLike, data) -> None:
     atomic_write_text(path, json.dumps(data, indent=2, default=str) + "\n")
 
 
+_PROTECTED = ("manifest.json", "model.safetensors", "decoder.safetensors")
+"""Files that mark a dataset or checkpoint folder: no command writes its outputs into one."""
+
+
+def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Check an output file before any work: FileExistsError when it exists and ``overwrite``
+    is not set; WmgenError when it is a directory, sits in a dataset or checkpoint folder,
+    or its folder cannot be created or written. Returns the path."""
+    from wmgen.errors import WmgenError
+
+    path = Path(path)
+    if path.is_dir():
+        raise WmgenError(f"{path}: is a directory; give a file name")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists; pass --overwrite to replace it, or choose another name")
+    folder = path.parent
+    marks = [m for m in _PROTECTED if (folder / m).is_file()]
+    if marks:
+        raise WmgenError(f"{path}: {folder} is a dataset or checkpoint folder (it holds {marks[0]}); "
+                         "write outputs elsewhere")
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise WmgenError(f"{path}: cannot write into {existing} (not a writable folder)")
+    return path
+
+
 def write_results(json_path: str | os.PathLike, data, markdown: str) -> tuple[Path, Path]:
     """Write a benchmark's ``data`` to ``json_path`` and its ``markdown`` table beside it (the
     same name with ``.md``), each atomically, creating the folder; returns the two paths."""

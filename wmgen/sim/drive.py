@@ -98,8 +98,13 @@ def relative_motion(prev_pose: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.array([c * dx + s * dy, -s * dx + c * dy, 0.0, 0.0, 0.0, dyaw], dtype=np.float32)
 
 
-def record_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
-    """Drive ``spec`` with the privileged expert and record every sensor at 10 Hz."""
+def record_drive(spec: DriveSpec, sensors: SensorConfig, on_frame=None) -> DriveRecord:
+    """Drive ``spec`` with the privileged expert and record every sensor at 10 Hz.
+
+    ``on_frame(t, world, noise_rng)``, when given, is called after frame t is rendered and
+    before its action is applied (where ``wmgen.fidelity`` forks the world); it must not
+    step the world or draw from the generator (fork or copy them instead).
+    """
     # Heavy imports stay local so that `wmgen --help` and data reading do not import the simulator.
     from wmgen.sim.disturbance import DisturbanceSchedule, parse_disturbances
     from wmgen.sim.expert import PrivilegedExpert
@@ -123,6 +128,8 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
     for t in range(spec.steps):
         scene = world.scene_state()
         obs = suite.render(scene, spec.appearance, noise_rng)
+        if on_frame is not None:
+            on_frame(t, world, noise_rng)
         pose = np.asarray(world.ego_pose, dtype=np.float64)
         label = np.asarray(expert.act(), dtype=np.float32)
         applied, active = schedule.apply(t, label)

@@ -17,6 +17,7 @@ ahead). The route is updated after every step as the ego advances.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import math
 from dataclasses import dataclass, field
@@ -132,6 +133,19 @@ class DrivingWorld:
         if self.env is not None:
             self.env.close()
             self.env = None
+
+    def fork(self) -> "DrivingWorld":
+        """An independent copy of the world at this instant: traffic, route and the simulator's
+        random state. Stepping it with the actions this world gets replays this world's future
+        exactly; other actions give the future the traffic would have reacted with. The static
+        road geometry is shared, not copied."""
+        self._require_reset()
+        memo = {} if self._road_geometry is None else {id(self._road_geometry): self._road_geometry}
+        twin = copy.deepcopy(self, memo)
+        # the identity-keyed caches hold copied objects under the originals' ids: re-key them
+        twin._vehicle_ids = {id(v): (v, n) for v, n in twin._vehicle_ids.values()}
+        twin._lane_samples = {id(entry[0]): entry for entry in twin._lane_samples.values()}
+        return twin
 
     def step(self, action) -> StepResult:
         """Apply a wmgen action ``[steering, acceleration]`` (each in [-1, 1]) for 0.1 s."""

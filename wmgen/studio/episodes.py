@@ -169,11 +169,13 @@ def drive_fresh(
     sensors,
     appearance: str | None = None,
     disturb: str = "",
+    on_frame=None,
 ) -> RealEpisode:
     """Drive ``scenario`` with seed ``seed`` for ``steps`` frames now (the privileged expert
     drives, the sensors render). ``sensors``: a ``SensorConfig`` or its dict (e.g. a
     checkpoint's ``meta["sensors"]``); ``appearance`` defaults to ``"clear"``; ``disturb``
     is a disturbance spec such as ``"30@50:3"``. The drive ends early on a crash or off-road.
+    ``on_frame`` reaches ``wmgen.sim.drive.record_drive`` (a hook at each rendered frame).
     """
     from wmgen.sim.config import SensorConfig
     from wmgen.sim.drive import DriveSpec, record_drive
@@ -191,7 +193,7 @@ def drive_fresh(
         steps=int(steps),
         disturbances=disturb,
     )
-    record = record_drive(spec, sensors)
+    record = record_drive(spec, sensors, on_frame=on_frame)
     return _from_record(record, f"fresh:{scenario}/seed{int(seed)}", sensors.to_dict())
 
 
@@ -243,7 +245,8 @@ def model_batch(
 
     rgb (1, T, NCAM, 3, H, W) float32 [0, 1]; bev (1, T, Hb, Wb) int64; route
     (1, T, 1, Hb, Wb) float32 {0, 1}; speed (1, T, 1); action (1, T, 2) (the expert's
-    labels, the posterior's a*); ego_motion (1, T, 6); intrinsics (1, NCAM, 3, 3);
+    labels); applied_action (1, T, 2) (what the drive executed: the posterior's a*, which
+    differs from the label on pushed or noised frames); ego_motion (1, T, 6); intrinsics (1, NCAM, 3, 3);
     extrinsics (1, NCAM, 4, 4). The ego motion of frame ``start`` stays the recorded one.
     """
     stop = ep.frames if stop is None else int(stop)
@@ -266,6 +269,7 @@ def model_batch(
         "route": t(ep.route[s][:, None]),  # (1, T, 1, Hb, Wb)
         "speed": t(ep.speed[s][:, None]),  # (1, T, 1)
         "action": t(ep.action[s]),  # (1, T, 2)
+        "applied_action": t(ep.applied_action[s]),  # (1, T, 2)
         "ego_motion": t(ep.ego_motion[s]),  # (1, T, 6)
         "intrinsics": t(ep.intrinsics),  # (1, NCAM, 3, 3)
         "extrinsics": t(ep.extrinsics),  # (1, NCAM, 4, 4)

@@ -1,7 +1,8 @@
 """Warm up the posterior on real frames, then imagine forward with the prior under a script.
 
 ``warm_up(model, ep, frames)`` runs the posterior means over the first ``frames`` real
-frames (``model.observe(model.encode(batch), batch["action"], sample=False)``); its
+frames (``model.observe(model.encode(batch), batch["applied_action"], sample=False)``: the
+posterior conditions on the actions the drive executed, as in training); its
 ``final`` state is where imagination starts. ``imagine(model, state, horizon, script)``
 rolls the prior forward ``horizon`` steps; at each imagined step k (0-based) the script
 sees k and the policy's proposed action and returns the action applied.
@@ -195,7 +196,7 @@ def warm_up(model, ep: RealEpisode, frames: int, start: int = 0) -> Rollout:
     check_model_shapes(ep, model)
     batch = model_batch(ep, start, start + frames)
     with torch.no_grad():
-        return model.observe(model.encode(batch), batch["action"], sample=False)
+        return model.observe(model.encode(batch), batch["applied_action"], sample=False)
 
 
 @dataclass
