@@ -29,6 +29,13 @@ def _csv(value: str) -> list[str]:
     return items
 
 
+def _floats(value: str) -> list[float]:
+    try:
+        return [float(x) for x in _csv(value)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {value!r}") from None
+
+
 def _shard_range(value: str) -> tuple[int, int]:
     try:
         start, end = (int(v) for v in value.split(":"))
@@ -319,6 +326,35 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _defaults(cls) -> dict:
+    """A config dataclass's field defaults, so that CLI defaults are written once, in the config."""
+    import dataclasses
+
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+
+
+def cmd_fidelity(args: argparse.Namespace) -> int:
+    from wmgen.fidelity.run import FidelityConfig, run_fidelity
+
+    cfg = FidelityConfig(
+        checkpoint=args.checkpoint, out=args.out, decoder=args.decoder, decoder_checkpoint=args.decoder_checkpoint,
+        scenarios=tuple(args.scenarios), seeds=args.seeds, starts_per_drive=args.starts_per_drive,
+        plans=tuple(args.plans) + tuple(args.plan), horizons=tuple(args.horizons), warmup=args.warmup, appearance=args.appearance,
+        workers=args.workers, steps_diffusion=args.steps_diffusion, contact_m=args.contact_m, ttc_s=args.ttc_s,
+        overwrite=args.overwrite, progress=not args.quiet,
+    )
+    result = run_fidelity(cfg)
+    def f(x) -> str:
+        return "  –  " if x is None else f"{x:.3f}"
+
+    for label, preds in result["summary"]["all"]["horizons"].items():
+        cells = "   ".join(f"{name} {f(p['iou']['vehicle'])} / {f(p['miou'])}" for name, p in preds.items())
+        print(f"{label:>4} s  vehicle IoU / mIoU:  {cells}")
+    print(f"wrote {args.out} and {args.out[:-5]}.md ({result['forks']} forks, {result['wall_s']:.0f} s, "
+          f"{result['forks_per_s']:.2f} forks/s)")
+    return 0
+
+
 # (new cmd_* functions go above this line; edit this file only with small inserts)
 
 
@@ -522,6 +558,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoints", default=None, help="folder with small-wm/ and small-bc/ (default: the shipped)")
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes (default 2)")
     p.add_argument("--quiet", action="store_true", help="no stage headers or progress bars")
+
+    from wmgen.fidelity.plans import PLANS
+    from wmgen.fidelity.run import FidelityConfig
+
+    d = _defaults(FidelityConfig)
+    p = add("fidelity", cmd_fidelity, "Check imagination against the simulator: run action plans in the world model's "
+                                      "prior and in a fork of the simulator, score the decoded frames against the "
+                                      "simulated ones beside the frozen and ego-warp baselines, forecast collisions.")
+    p.add_argument("--checkpoint", required=True, help="world-model run or step_* folder (mode wm: it needs a prior)")
+    p.add_argument("--decoder", default=d["decoder"], help=f"registered decoder (default {d['decoder']}, the model's own)")
+    p.add_argument("--decoder-checkpoint", default=None, metavar="DIR",
+                   help="decoder folder from `wmgen train-decoder` for --decoder")
+    p.add_argument("--scenarios", type=_csv, default=list(d["scenarios"]),
+                   help=f"comma-separated scenarios of the fresh drives (default {','.join(d['scenarios'])})")
+    p.add_argument("--seeds", type=int, default=d["seeds"], help=f"fresh drives per scenario (default {d['seeds']})")
+    p.add_argument("--starts-per-drive", type=int, default=d["starts_per_drive"],
+                   help=f"fork points per drive (default {d['starts_per_drive']})")
+    p.add_argument("--plans", type=_csv, default=list(d["plans"]), metavar="NAMES",
+                   help=f"comma-separated named plans: {', '.join(PLANS)} (default all; docs/fidelity.md)")
+    p.add_argument("--plan", action="append", default=[], metavar="NAME=SCRIPT",
+                   help="a plan of your own: an action script of `wmgen decode --imagine` whose step 0 is the "
+                        "fork's frame, e.g. 'swerve=hold:10' or 'dodge=push:20@0-4;brake@5-'; repeatable")
+    p.add_argument("--horizons", type=_floats, default=list(d["horizons"]),
+                   metavar="SECONDS", help=f"scored horizons in seconds (default {','.join(f'{h:g}' for h in d['horizons'])})")
+    p.add_argument("--warmup", type=int, default=d["warmup"],
+                   help=f"real frames the posterior observes before each fork (default {d['warmup']})")
+    p.add_argument("--appearance", default=d["appearance"], help="train | heldout | an appearance name (default train)")
+    p.add_argument("--workers", type=int, default=d["workers"], help=f"processes (0 = this one; default {d['workers']})")
+    p.add_argument("--steps-diffusion", type=int, default=None, metavar="N",
+                   help="sampling steps for decoders that take them (diffusion)")
+    p.add_argument("--contact-m", type=float, default=d["contact_m"],
+                   help=f"collision reading: a vehicle this close to the ego's box [m] (default {d['contact_m']:g})")
+    p.add_argument("--ttc-s", type=float, default=d["ttc_s"],
+                   help=f"collision reading: time to collision ahead under this [s] (default {d['ttc_s']:g})")
+    p.add_argument("--out", required=True, metavar="X.json", help="results file; the markdown table goes beside it (X.md)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     # (new subcommands go above this line, one `p = add(...)` block each)
     return parser

@@ -120,15 +120,17 @@ def reader_for(cfg: FidelityConfig, sensors) -> CollisionReader:
     return CollisionReader(sensors.bev.resolution, cfg.contact_m, cfg.ttc_s)
 
 
-def _scorer(cfg: FidelityConfig):
+def _scorer(cfg: FidelityConfig, loaded=None):
+    """The worker's ImaginationScorer, from ``loaded`` (``_load``'s tuple) or the checkpoint."""
     from wmgen.fidelity.fork import ImaginationScorer
 
-    model, decoder, sensors, _ = _load(cfg)
+    model, decoder, sensors, _ = loaded or _load(cfg)
     return ImaginationScorer(model, decoder, sensors, cfg.warmup, cfg.horizon_steps(), reader_for(cfg, sensors),
                              cfg.steps_diffusion)
 
 
 def _init_worker(cfg: FidelityConfig) -> None:
+    """A worker process: one thread each (the pool is the parallelism), its own model."""
     global _SCORER
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
@@ -253,7 +255,9 @@ def run_fidelity(cfg: FidelityConfig) -> dict:
     if not cfg.keep_frames:
         check_output(out, cfg.overwrite)
         check_output(out.with_suffix(".md"), cfg.overwrite)
-    _, _, sensors, meta = _load(cfg)  # a BC checkpoint or a wrong decoder fails here, before any drive
+    global _SCORER
+    loaded = _load(cfg)  # a BC checkpoint or a wrong decoder fails here, before any drive
+    _, _, sensors, meta = loaded
     plan = plan_drives(cfg)
     t0 = time.perf_counter()
     bar = None
@@ -264,7 +268,7 @@ def run_fidelity(cfg: FidelityConfig) -> dict:
     forks: list[dict] = []
     tasks = [(cfg, e) for e in plan]
     if cfg.workers <= 0:
-        _init_worker(cfg)
+        _SCORER = _scorer(cfg, loaded)
         results = map(_run, tasks)
         pool = None
     else:
