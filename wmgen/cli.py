@@ -309,7 +309,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         decoder_checkpoint=args.decoder_checkpoint, scenarios=tuple(args.scenarios), seeds=args.seeds,
         steps=args.steps, data=args.data, data_drives=args.drives, results=tuple(args.results or ()),
         fresh_eval=not args.no_eval, eval_steps=args.eval_steps, workers=args.workers, warmup=args.warmup,
-        horizon=args.horizon, real_steps=args.real_steps, progress=not args.quiet,
+        horizon=args.horizon, real_steps=args.real_steps, fidelity=not args.no_fidelity,
+        fidelity_drives=args.fidelity_drives, fidelity_plans=tuple(args.fidelity_plans),
+        fidelity_horizons=tuple(args.fidelity_horizons), fidelity_clips=args.fidelity_clips, progress=not args.quiet,
     )
     report = build_report(cfg)
     print(f"wrote {args.out} and {json_path(args.out)}: {report['summary']['flags']} finding(s)")
@@ -339,7 +341,8 @@ def cmd_fidelity(args: argparse.Namespace) -> int:
     cfg = FidelityConfig(
         checkpoint=args.checkpoint, out=args.out, decoder=args.decoder, decoder_checkpoint=args.decoder_checkpoint,
         scenarios=tuple(args.scenarios), seeds=args.seeds, starts_per_drive=args.starts_per_drive,
-        plans=tuple(args.plans) + tuple(args.plan), horizons=tuple(args.horizons), warmup=args.warmup, appearance=args.appearance,
+        plans=tuple(args.plans) + tuple(args.plan), horizons=tuple(args.horizons), warmup=args.warmup,
+        start_rule=args.starts, near_m=args.near_m, appearance=args.appearance,
         workers=args.workers, steps_diffusion=args.steps_diffusion, contact_m=args.contact_m, ttc_s=args.ttc_s,
         overwrite=args.overwrite, progress=not args.quiet,
     )
@@ -543,10 +546,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results files of `wmgen eval` for the closed-loop section (default: a fresh short eval)")
     p.add_argument("--no-eval", action="store_true", help="no fresh evaluation when --results is not given")
     p.add_argument("--eval-steps", type=int, default=150, help="frames per drive of the fresh evaluation")
-    p.add_argument("--workers", type=int, default=0, help="processes for the fresh evaluation (0 = this one)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="processes for the fresh evaluation and the fidelity run (0 = this one)")
     p.add_argument("--warmup", type=int, default=10, help="real frames before imagination starts (default 10)")
     p.add_argument("--horizon", type=int, default=30, help="imagined steps per counterfactual (default 30)")
     p.add_argument("--real-steps", type=int, default=60, help="frames of each real pushed drive (default 60)")
+    from wmgen.report import ReportConfig
+
+    d = _defaults(ReportConfig)
+    p.add_argument("--no-fidelity", action="store_true",
+                   help="skip the 'Is imagination faithful?' section (imagination against a fork of the simulator)")
+    p.add_argument("--fidelity-drives", type=int, default=d["fidelity_drives"],
+                   help=f"fresh drives per scenario for that section, one start each (default {d['fidelity_drives']})")
+    p.add_argument("--fidelity-plans", type=_csv, default=list(d["fidelity_plans"]), metavar="NAMES",
+                   help=f"its action plans (wmgen fidelity's; default {','.join(d['fidelity_plans'])})")
+    p.add_argument("--fidelity-horizons", type=_floats, default=list(d["fidelity_horizons"]), metavar="SECONDS",
+                   help=f"its scored horizons (default {','.join(f'{h:g}' for h in d['fidelity_horizons'])})")
+    p.add_argument("--fidelity-clips", type=int, default=d["fidelity_clips"],
+                   help=f"its worst forks shown as clips (default {d['fidelity_clips']})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add("demo", cmd_demo, "The main job: closed-loop drives, metrics table, counterfactual video, report, viewer.")
@@ -560,7 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no stage headers or progress bars")
 
     from wmgen.fidelity.plans import PLANS
-    from wmgen.fidelity.run import FidelityConfig
+    from wmgen.fidelity.run import START_RULES, FidelityConfig
 
     d = _defaults(FidelityConfig)
     p = add("fidelity", cmd_fidelity, "Check imagination against the simulator: run action plans in the world model's "
@@ -584,6 +601,11 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="SECONDS", help=f"scored horizons in seconds (default {','.join(f'{h:g}' for h in d['horizons'])})")
     p.add_argument("--warmup", type=int, default=d["warmup"],
                    help=f"real frames the posterior observes before each fork (default {d['warmup']})")
+    p.add_argument("--starts", default=d["start_rule"], choices=START_RULES,
+                   help="spaced: every K frames from the warm-up on (K = the longest horizon); near: the first "
+                        "frames with a vehicle beside or ahead within --near-m (default spaced)")
+    p.add_argument("--near-m", type=float, default=d["near_m"],
+                   help=f"distance of the near start rule [m] (default {d['near_m']:g})")
     p.add_argument("--appearance", default=d["appearance"], help="train | heldout | an appearance name (default train)")
     p.add_argument("--workers", type=int, default=d["workers"], help=f"processes (0 = this one; default {d['workers']})")
     p.add_argument("--steps-diffusion", type=int, default=None, metavar="N",

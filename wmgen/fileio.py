@@ -33,8 +33,8 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     fsync_path(path.parent)
 
 
-def atomic_write_json(path: str | os.PathLike, data) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, default=str) + "\n")
+def atomic_write_json(path: str | os.PathLike, data, indent: int | None = 2) -> None:
+    atomic_write_text(path, json.dumps(data, indent=indent, default=str) + "\n")
 
 
 _PROTECTED = ("manifest.json", "model.safetensors", "decoder.safetensors")
@@ -65,13 +65,13 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
     return path
 
 
-def write_results(json_path: str | os.PathLike, data, markdown: str) -> tuple[Path, Path]:
+def write_results(json_path: str | os.PathLike, data, markdown: str, indent: int | None = 2) -> tuple[Path, Path]:
     """Write a benchmark's ``data`` to ``json_path`` and its ``markdown`` table beside it (the
     same name with ``.md``), each atomically, creating the folder; returns the two paths."""
     json_path = Path(json_path)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     md_path = json_path.with_suffix(".md")
-    atomic_write_json(json_path, data)
+    atomic_write_json(json_path, data, indent=indent)
     atomic_write_text(md_path, markdown)
     return json_path, md_path
 

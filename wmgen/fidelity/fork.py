@@ -73,14 +73,16 @@ def simulate(world, rng, suite, appearance: str, first: dict, steps: int, act) -
 
 
 class DriveForks:
-    """The expert's drive of one (scenario, seed, appearance) with a fork at each start frame."""
+    """The expert's drive of one (scenario, seed, appearance) with a fork at each start frame:
+    ``starts`` is a list of frames, or a callable ``(t, world, taken) -> bool`` deciding at each
+    rendered frame (``taken``: the start frames chosen so far)."""
 
-    def __init__(self, scenario: str, seed: int, appearance: str, sensors, starts: list[int], steps: int) -> None:
+    def __init__(self, scenario: str, seed: int, appearance: str, sensors, starts, steps: int) -> None:
         self.snapshots: dict[int, tuple] = {}
-        wanted = set(starts)
+        choose = starts if callable(starts) else (lambda t, world, taken, wanted=frozenset(starts): t in wanted)
 
         def hook(t, world, rng) -> None:
-            if t in wanted:
+            if choose(t, world, sorted(self.snapshots)):
                 self.snapshots[t] = (world.fork(), copy.deepcopy(rng))
 
         self.episode: RealEpisode = drive_fresh(scenario, seed, steps, sensors, appearance, on_frame=hook)

@@ -8,8 +8,9 @@ then gets the very same actions, so both futures answer one question: what happe
 these actions.
 
 ``ram`` is a plan of the simulator's: a privileged controller that steers at the nearest
-vehicle ahead (pure pursuit on its current position) at full throttle, so that a good share
-of forks do crash; the imagination then gets the actions it took, as it does for ``replay``.
+vehicle beside or ahead (pure pursuit on its current position) at full throttle, so that a
+good share of forks do crash; the imagination then gets the actions it took, as it does for
+``replay``.
 
 Named plans (``PLANS``); ``--plans`` also takes ``NAME=SCRIPT`` for a plan of one's own,
 e.g. ``swerve=hold:10``.
@@ -103,14 +104,15 @@ def parse_plans(items) -> tuple[Plan, ...]:
 
 
 RAM_RANGE_M = 40.0  # vehicles farther than this are not aimed at
-RAM_FIELD_RAD = 1.2  # only vehicles within ±69° of the heading
+RAM_FIELD_RAD = 2.0  # vehicles within ±115° of the heading: ahead and beside
+RAM_BEHIND_M = 2.5  # ... whose centre is at most this far behind the ego's
 WHEELBASE_M = 5.0  # highway-env's vehicle length, the bicycle model's wheelbase
 MAX_STEERING_DEG = 45.0
 
 
 def ram_action(world) -> np.ndarray:
-    """The ``ram`` controller: [steering, acceleration] steering at the nearest vehicle ahead
-    (pure pursuit: δ = atan(2 L sin α / d)), full throttle; straight on when none is ahead."""
+    """The ``ram`` controller: [steering, acceleration] steering at the nearest vehicle beside
+    or ahead (pure pursuit: δ = atan(2 L sin α / d)), full throttle; straight on when none is."""
     scene = world.scene_state()
     x, y, yaw = (float(v) for v in scene.ego_pose)
     steer = 0.0
@@ -119,9 +121,22 @@ def ram_action(world) -> np.ndarray:
         dx, dy = scene.vehicles[:, 0] - x, scene.vehicles[:, 1] - y
         xe, ye = c * dx + s * dy, -s * dx + c * dy  # in the ego frame (x forward, y left)
         dist, bearing = np.hypot(xe, ye), np.arctan2(ye, xe)
-        ok = (xe > 0) & (dist < RAM_RANGE_M) & (np.abs(bearing) < RAM_FIELD_RAD)
+        ok = (xe > -RAM_BEHIND_M) & (dist < RAM_RANGE_M) & (np.abs(bearing) < RAM_FIELD_RAD)
         if ok.any():
             i = int(np.argmin(np.where(ok, dist, np.inf)))
             delta = math.atan(2.0 * WHEELBASE_M * math.sin(bearing[i]) / max(dist[i], 1.0))
             steer = float(np.clip(math.degrees(delta) / MAX_STEERING_DEG, -1.0, 1.0))
     return np.array([steer, 1.0], dtype=np.float32)
+
+
+def nearest_vehicle_m(world) -> float:
+    """Centre distance [m] from the ego to the nearest vehicle beside or ahead of it (inf: none);
+    what the ``near`` start rule of ``wmgen fidelity`` reads."""
+    scene = world.scene_state()
+    if not len(scene.vehicles):
+        return math.inf
+    x, y, yaw = (float(v) for v in scene.ego_pose)
+    dx, dy = scene.vehicles[:, 0] - x, scene.vehicles[:, 1] - y
+    xe = math.cos(yaw) * dx + math.sin(yaw) * dy
+    dist = np.where(xe > -RAM_BEHIND_M, np.hypot(dx, dy), np.inf)
+    return float(dist.min())

@@ -2,9 +2,12 @@
 
 Drives are fresh and held out: scenario k, drive i → seed ``FIDELITY_SEED_BASE + 100·k + i``
 (training data uses small seeds, evaluation ``wmgen.eval.runner.EVAL_SEED_BASE``), the
-appearances cycling through the chosen set. In each drive the expert drives; starts are
-``warmup − 1 + j·K`` (K = the longest horizon in frames) so the futures of one drive do not
-overlap. Each start × plan is a fork (``wmgen.fidelity.fork``).
+appearances cycling through the chosen set. In each drive the expert drives; with the
+``spaced`` start rule the starts are ``warmup − 1 + j·K`` (K = the longest horizon in frames)
+so the futures of one drive do not overlap; the ``near`` rule takes instead the first frames
+(at least K apart, from ``warmup − 1`` on) where a vehicle beside or ahead is within
+``near_m``: the interactions a safety check is about. Each start × plan is a fork
+(``wmgen.fidelity.fork``).
 
 Aggregates (``summarise``), per horizon and predictor (model, frozen, ego_warp), over all
 forks and per plan: BEV IoU per class pooled over forks (Σ intersection / Σ union; the same
@@ -33,6 +36,8 @@ from wmgen.fidelity.scores import NUM_CLASSES, CollisionReader
 from wmgen.sim.config import BEV_CLASSES
 
 FIDELITY_SEED_BASE = 60_000_000
+START_RULES = ("spaced", "near")
+NEAR_SEARCH_STARTS = 4  # the near rule drives this many times longer than the spaced one to find its starts
 GAP_BINS_M = (0.0, 1.0, 3.0, 6.0)  # reliability table: smallest decoded gap in [0], (0, 1], (1, 3], (3, 6], > 6 m
 
 
@@ -48,11 +53,16 @@ class FidelityConfig:
     plans: tuple[str, ...] = tuple(PLANS)  # names or NAME=SCRIPT items (wmgen.fidelity.plans)
     horizons: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0)  # seconds after the last real frame
     warmup: int = 10  # real frames the posterior observes before each start
+    start_rule: str = "spaced"  # "spaced" | "near" (see the module docstring)
+    near_m: float = 12.0  # the near rule: a vehicle beside or ahead within this [m]
     appearance: str = "train"  # "train" | "heldout" | an appearance name
     workers: int = 2  # processes (0 = this one)
     steps_diffusion: int | None = None  # sampling steps for decoders that take them
-    contact_m: float = 0.5  # CollisionReader: a vehicle this close to the ego's box is a collision
-    ttc_s: float = 1.0  # CollisionReader: a time to collision below this is one
+    # the collision reading (CollisionReader); on the simulator's own BEV, contact within 0.25 m
+    # (the next pixel at 0.5 m/px) and no TTC rule read the crashes of 288 forks without a miss or
+    # a false alarm up to 2 s; a TTC rule of 0.5-1 s cut its precision to 0.2-0.4
+    contact_m: float = 0.25
+    ttc_s: float = 0.0  # 0 = off
     overwrite: bool = False
     progress: bool = True
     keep_frames: bool = False  # return each fork's frames (report clips); never written to JSON
@@ -66,6 +76,8 @@ class FidelityConfig:
             raise WmgenError(f"--horizons must be seconds in [0, 30], got {self.horizons}")
         if self.contact_m < 0 or self.ttc_s < 0:
             raise WmgenError(f"--contact-m and --ttc-s must be >= 0, got {self.contact_m}, {self.ttc_s}")
+        if self.start_rule not in START_RULES:
+            raise WmgenError(f"--starts must be one of {', '.join(START_RULES)}, got {self.start_rule!r}")
         if not str(self.out).endswith(".json"):
             raise WmgenError(f"--out {self.out}: the results file must end in .json (the table goes beside it as .md)")
 
@@ -85,12 +97,22 @@ def plan_drives(cfg: FidelityConfig) -> list[dict]:
             for k, sc in enumerate(cfg.scenarios) for i in range(cfg.seeds)]
 
 
-def start_frames(cfg: FidelityConfig) -> tuple[list[int], int]:
-    """The start frames of each drive and the drive's length in frames."""
+def start_frames(cfg: FidelityConfig):
+    """The start rule of each drive (frames, or a per-frame decision) and the drive's length."""
     k = max(cfg.horizon_steps().values())
     stride = max(k, 1)
-    starts = [cfg.warmup - 1 + j * stride for j in range(cfg.starts_per_drive)]
-    return starts, starts[-1] + k + 1
+    first = cfg.warmup - 1
+    if cfg.start_rule == "spaced":
+        starts = [first + j * stride for j in range(cfg.starts_per_drive)]
+        return starts, starts[-1] + k + 1
+    from wmgen.fidelity.plans import nearest_vehicle_m
+
+    def near(t: int, world, taken: list[int]) -> bool:
+        if t < first or len(taken) >= cfg.starts_per_drive or (taken and t < taken[-1] + stride):
+            return False
+        return nearest_vehicle_m(world) <= cfg.near_m
+
+    return near, first + NEAR_SEARCH_STARTS * stride * cfg.starts_per_drive + k + 1
 
 
 # ----------------------------------------------------------------------------- workers
@@ -307,5 +329,5 @@ def run_fidelity(cfg: FidelityConfig) -> dict:
     if cfg.keep_frames:
         result["frames"] = frames
         return result
-    write_results(out, result, markdown_table(result))
+    write_results(out, result, markdown_table(result), indent=None)  # compact: one record per fork, many forks
     return result

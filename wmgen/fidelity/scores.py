@@ -120,8 +120,10 @@ def frame_scores(pred_bev, true_bev, pred_rgb, true_rgb, cfg: BEVConfig) -> dict
     pp, tp = lane_pose(pred_bev, cfg.resolution, cfg.ego_row), lane_pose(true_bev, cfg.resolution, cfg.ego_row)
     lane = None if pp is None or tp is None else {
         "lateral_err_m": abs(pp.lateral_m - tp.lateral_m), "heading_err_deg": abs(pp.heading_deg - tp.heading_deg)}
-    return {"inter": inter, "union": union, "psnr_db": psnr(pred_rgb, true_rgb), "ssim": ssim(pred_rgb, true_rgb),
-            "lane": lane}
+    if lane is not None:
+        lane = {k: round(v, 4) for k, v in lane.items()}
+    return {"inter": inter, "union": union, "psnr_db": round(psnr(pred_rgb, true_rgb), 4),
+            "ssim": round(ssim(pred_rgb, true_rgb), 5), "lane": lane}
 
 
 @dataclass(frozen=True)
@@ -133,8 +135,8 @@ class CollisionReader:
     to the box is 0 m away."""
 
     resolution: float
-    contact_m: float = 0.5  # a vehicle this close to the ego's box is a collision [m]
-    ttc_s: float = 1.0  # a time to collision below this is a collision about to happen [s]
+    contact_m: float = 0.25  # a vehicle this close to the ego's box is a collision [m]
+    ttc_s: float = 0.0  # a time to collision below this is a collision about to happen [s]; 0 = off
     corridor_m: float = 1.5  # half-width of the corridor ahead the TTC reads [m]
     dt: float = 0.1
 
@@ -162,7 +164,8 @@ class CollisionReader:
 
     def fires(self, gap_m: float | None, ttc_s: float | None) -> bool:
         """Whether one frame's reading (None = no vehicle / not closing) is a collision."""
-        return (gap_m is not None and gap_m <= self.contact_m) or (ttc_s is not None and ttc_s <= self.ttc_s)
+        return (gap_m is not None and gap_m <= self.contact_m) or (
+            self.ttc_s > 0 and ttc_s is not None and ttc_s <= self.ttc_s)
 
     def first_collision(self, gaps, ttcs) -> int | None:
         """1-based index of the first frame read as a collision, or None."""

@@ -80,8 +80,10 @@ def markdown_table(result: dict) -> str:
     out += ["## Vehicle IoU per plan", "", *plan_table(summary), "",
             "## Collision forecast", "",
             f"A collision is read from a BEV sequence when a vehicle pixel comes within {cfg['contact_m']:g} m of "
-            f"the ego's box or the time to collision with the nearest vehicle ahead falls under {cfg['ttc_s']:g} s; "
-            "the simulator's crash within the horizon is the truth.", "",
+            "the ego's box" + (f" or the time to collision with the nearest vehicle ahead falls under {cfg['ttc_s']:g} s"
+                               if cfg["ttc_s"] > 0 else "")
+            + "; the simulator's crash within the horizon is the truth. The reader applied to the simulator's own "
+            "BEV is the reading's ceiling; a predictor that never reads a collision has no precision (–).", "",
             *collision_table(summary["all"]), ""]
     labels = list(summary["all"]["collision"])
     if labels:
