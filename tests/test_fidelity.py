@@ -218,7 +218,7 @@ def test_the_near_start_rule_forks_where_a_vehicle_is_close():
     from wmgen.fidelity.plans import nearest_vehicle_m
     from wmgen.fidelity.run import start_frames
 
-    cfg = FidelityConfig(checkpoint="c", out="x.json", start_rule="near", near_m=15.0, starts_per_drive=2,
+    cfg = FidelityConfig(checkpoint="c", out="x.json", start_rule="near", near_m=22.0, starts_per_drive=2,
                          warmup=4, horizons=(0.5,))
     rule, steps = start_frames(cfg)
     seen = {}
@@ -232,5 +232,5 @@ def test_the_near_start_rule_forks_where_a_vehicle_is_close():
     forks = DriveForks("highway", 3, "clear", TINY, spy, steps)
     starts = sorted(forks.snapshots)
     assert starts == sorted(seen) and 1 <= len(starts) <= 2
-    assert all(d <= 15.0 for d in seen.values()) and starts[0] >= 3
+    assert all(d <= 22.0 for d in seen.values()) and starts[0] >= 3
     assert all(b - a >= 5 for a, b in zip(starts, starts[1:]))
