@@ -4,6 +4,7 @@ and `wmgen fidelity` end to end."""
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 
@@ -44,7 +45,7 @@ def test_a_fork_under_the_experts_actions_replays_the_drive_frame_for_frame():
     for t0 in (5, 12):
         world, rng = forks.fork(t0)
         sim, actions = simulate(world, rng, suite, ep.appearance, {"rgb": ep.rgb[t0], "bev": ep.bev[t0]}, 10,
-                                lambda j, w: ep.applied_action[t0 + j])
+                                lambda j, w, t0=t0: ep.applied_action[t0 + j])
         np.testing.assert_array_equal(sim.rgb, ep.rgb[t0:t0 + 11])  # sensor noise included
         np.testing.assert_array_equal(sim.bev, ep.bev[t0:t0 + 11])
         np.testing.assert_array_equal(actions, ep.applied_action[t0:t0 + 10])
@@ -233,4 +234,4 @@ def test_the_near_start_rule_forks_where_a_vehicle_is_close():
     starts = sorted(forks.snapshots)
     assert starts == sorted(seen) and 1 <= len(starts) <= 2
     assert all(d <= 22.0 for d in seen.values()) and starts[0] >= 3
-    assert all(b - a >= 5 for a, b in zip(starts, starts[1:]))
+    assert all(b - a >= 5 for a, b in itertools.pairwise(starts))

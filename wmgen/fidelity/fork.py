@@ -206,7 +206,7 @@ class ImaginationScorer:
                 else:
                     commanded = ep.applied_action[t0:t0 + self.k] if plan.is_replay else None
                     imagined, actions = self.imagine(ep, t0, rollout, plan, commanded)
-                    sim, _ = simulate(*sim_args, lambda j, w: actions[j])
+                    sim, _ = simulate(*sim_args, lambda j, w, acts=actions: acts[j])
                 rec = self.score(ep, t0, plan, imagined, sim, actions)
                 if keep_frames:
                     rec["frames"] = {"imagined": imagined, "sim": sim}

@@ -21,6 +21,7 @@ precision, recall and a reliability table of the model's smallest decoded gap.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import time
@@ -83,7 +84,7 @@ class FidelityConfig:
 
     def horizon_steps(self, dt: float = 0.1) -> dict[str, int]:
         """Horizon label (seconds, as written in the results) → frames after the last real one."""
-        return {f"{h:g}": int(round(h / dt)) for h in sorted(set(self.horizons))}
+        return {f"{h:g}": round(h / dt) for h in sorted(set(self.horizons))}
 
     def plan_objects(self) -> tuple[Plan, ...]:
         return parse_plans(self.plans)
@@ -230,7 +231,7 @@ def collision_forecast(forks: list[dict], steps: int, reader: CollisionReader) -
 
 def _gap_labels() -> list[str]:
     edges = GAP_BINS_M
-    return ["0 (contact)"] + [f"({a:g}, {b:g}]" for a, b in zip(edges, edges[1:])] + [f"> {edges[-1]:g} or none"]
+    return ["0 (contact)"] + [f"({a:g}, {b:g}]" for a, b in itertools.pairwise(edges)] + [f"> {edges[-1]:g} or none"]
 
 
 def _gap_bin(gap: float) -> int:

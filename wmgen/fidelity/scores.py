@@ -151,7 +151,7 @@ class CollisionReader:
             near = 0.0
         else:
             near = float(max(dist[vehicle].min() - 1.0, 0.0) * self.resolution) if vehicle.any() else math.inf
-        rows, cols = np.nonzero(footprint)
+        rows = np.nonzero(footprint)[0]
         if len(rows) == 0:
             return near, math.inf
         w = bev.shape[1]

@@ -17,7 +17,8 @@ def scores_table(group: dict) -> list[str]:
     for label, preds in group["horizons"].items():
         for name, s in preds.items():
             lines.append(
-                f"| {label} s | {PREDICTOR_NAMES[name]} | " + " | ".join(_f(s["iou"][c]) for c in CLASSES)
+                f"| {label} s | {PREDICTOR_NAMES[name]} | "
+                + " | ".join(_f(s["iou"][c]) for c in CLASSES)
                 + f" | {_f(s['miou'])} | {_f(s['psnr_db'], 2)} | {_f(s['ssim'])} | {_f(s['lateral_err_m'], 2)}"
                 f" | {_f(s['heading_err_deg'], 1)} |")
     return lines
@@ -37,8 +38,8 @@ def reliability_table(group: dict, label: str) -> list[str]:
     c = group["collision"].get(label)
     if c is None:
         return []
-    lines = [f"Reliability at {label} s: the model's smallest decoded gap between the ego and a vehicle "
-             "up to the horizon, against the simulator's crash rate.", "",
+    lines = [(f"Reliability at {label} s: the model's smallest decoded gap between the ego and a vehicle "
+              "up to the horizon, against the simulator's crash rate."), "",
              "| smallest decoded gap | forks | crashed | crash rate |", "|---|---|---|---|"]
     lines += [f"| {b['gap_m']} | {b['n']} | {b['crashed']} | {_f(b['crash_rate'], 2)} |" for b in c["reliability"]]
     return lines
@@ -64,23 +65,23 @@ def markdown_table(result: dict) -> str:
     cfg, summary = result["config"], result["summary"]
     out = [
         f"# Imagination against the simulator: {cfg['checkpoint']} ({cfg['decoder']} decoder)", "",
-        f"{result['forks']} forks = {result['drives']} fresh drives ({', '.join(cfg['scenarios'])}; "
+        (f"{result['forks']} forks = {result['drives']} fresh drives ({', '.join(cfg['scenarios'])}; "
         f"{cfg['seeds']} per scenario, appearances {cfg['appearance']}) × up to {cfg['starts_per_drive']} starts × "
-        f"{len(cfg['plans'])} plans; warm-up {cfg['warmup']} real frames; {result['wall_s']:.0f} s with "
-        f"{result['workers']} worker(s), {_f(result['forks_per_s'], 2)} forks/s.", "",
-        "IoU is pooled over forks (Σ intersection / Σ union) per class; PSNR/SSIM and lane errors are means over "
+        f"{len(cfg['plans'])} plans, start rule {cfg.get('start_rule', 'spaced')}; warm-up {cfg['warmup']} real frames; {result['wall_s']:.0f} s with "
+        f"{result['workers']} worker(s), {_f(result['forks_per_s'], 2)} forks/s."), "",
+        ("IoU is pooled over forks (Σ intersection / Σ union) per class; PSNR/SSIM and lane errors are means over "
         "forks (lane errors: forks where both BEVs show a lane). Horizon 0 s is the last real frame: there the "
-        "model row is its posterior reconstruction and both baselines are exact.", "",
+        "model row is its posterior reconstruction and both baselines are exact."), "",
         "## All forks", "", *scores_table(summary["all"]), "",
     ]
     for key, title in (("not_pushed", "Forks without a steering override (replay, policy, brake, accelerate)"),
-                       ("pushed", "Forks with a steering override (pushes, lane changes)")):
+                       ("pushed", "Forks with a steering override (pushes, lane changes, ram)")):
         if key in summary:
             out += [f"## {title}", "", *scores_table(summary[key]), ""]
     out += ["## Vehicle IoU per plan", "", *plan_table(summary), "",
             "## Collision forecast", "",
-            f"A collision is read from a BEV sequence when a vehicle pixel comes within {cfg['contact_m']:g} m of "
-            "the ego's box" + (f" or the time to collision with the nearest vehicle ahead falls under {cfg['ttc_s']:g} s"
+            (f"A collision is read from a BEV sequence when a vehicle pixel comes within {cfg['contact_m']:g} m of "
+             "the ego's box") + (f" or the time to collision with the nearest vehicle ahead falls under {cfg['ttc_s']:g} s"
                                if cfg["ttc_s"] > 0 else "")
             + "; the simulator's crash within the horizon is the truth. The reader applied to the simulator's own "
             "BEV is the reading's ceiling; a predictor that never reads a collision has no precision (–).", "",
