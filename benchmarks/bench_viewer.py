@@ -10,6 +10,10 @@ Writes benchmarks/results/viewer.json and prints a summary. Target: <= 50 ms wit
 * end to end through the websocket: a minimal viser protocol client (zstd + msgpack, the
   wire format of ``viser.infra``) presses the "step" button and times until the camera
   image update arrives (no browser rendering in the loop);
+* the "truth (simulator)" toggle, off against on, on a fresh highway drive (the simulator
+  needs one): at app level (as above, plus the simulator's step, render and the IoU
+  readout) and end to end (the client ticks the checkbox over the websocket), the two
+  settings alternating sample by sample so that a changing load hits both alike;
 * memory: resident set size (RSS) of the server process with ``--clients`` protocol clients
   connected for ``--duration`` seconds, each playing its own episode at 10 Hz (sampled once a
   second), plus ``--browser-pages`` real Chromium pages if asked for (their own memory is
@@ -89,6 +93,55 @@ def app_latency(server, steps: int) -> dict:
     return out
 
 
+def truth_app_latency(server, steps: int) -> dict:
+    """StyleGAN, fresh highway drive: step + decode (+ simulator and IoU) + tiles + JPEG, with
+    truth off and on (two sessions stepped in turn)."""
+    from wmgen.viewer import frames as fr
+    from wmgen.viewer.app import MAX_STEPS, Command, ViewerSession
+    from wmgen.viewer.truth import readout
+
+    cfg = server.cfg
+    sessions = {}
+    for setting in ("off", "on"):
+        s = ViewerSession(server.model, server.decoders, server.meta.get("sensors"), cfg.warmup)
+        s.set_decoder("stylegan")
+        s.start_fresh("highway", 0, cfg.fresh_frames)
+        sessions[setting] = s
+    parts = {
+        setting: {"step": [], "decode": [], "truth": [], "compose_jpeg": [], "total": []}
+        for setting in sessions
+    }
+    for k in range(steps + 3):
+        for setting, s in sessions.items():
+            on = setting == "on"
+            if len(s.state.steps) >= MAX_STEPS - 1:
+                s.reset()
+            t0 = time.perf_counter()
+            s.step(Command("manual", 15.0 if k % 2 else -15.0, 0.0))
+            t1 = time.perf_counter()
+            s.decoded()
+            t2 = time.perf_counter()
+            if on:  # the simulator's step and render, and the readout
+                readout(s.truth_agreement(), s.truth())
+            t3 = time.perf_counter()
+            f = s.frame(truth=on)
+            h = cfg.image_height
+            cam = fr.pair(
+                f["real_rgb"], f["decoded_rgb"], h, "camera", "stylegan", f.get("truth_rgb")
+            )
+            bev = fr.pair(f["real_bev"], f["decoded_bev"], h, "BEV", "stylegan", f.get("truth_bev"))
+            fr.encode_jpeg(cam, cfg.jpeg_quality), fr.encode_jpeg(bev, cfg.jpeg_quality)
+            t4 = time.perf_counter()
+            if k >= 3:  # the first steps warm up allocators and caches
+                for key, v in zip(parts[setting], (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+                    parts[setting][key].append(1000 * v)
+    return {
+        "decoder": "stylegan",
+        "episode": sessions["on"].state.episode.source,
+        **{setting: {key: _stats(v) for key, v in p.items()} for setting, p in parts.items()},
+    }
+
+
 def msgspec_encode(obj) -> bytes:
     import msgspec
 
@@ -148,9 +201,10 @@ class ProtocolClient:
         except Exception:  # noqa: BLE001 - the connection closing ends the reader
             return
 
-    async def press(self, uuid: str) -> None:
+    async def press(self, uuid: str, value=True) -> None:
+        """Press a button (or set a checkbox, ``value``) as the web client does."""
         await self.ws.send(
-            msgspec_encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}})
+            msgspec_encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}})
         )
 
     async def wait_update(self, uuid: str, timeout: float = 30.0) -> float:
@@ -195,6 +249,48 @@ async def websocket_latency(server, url: str, steps: int) -> dict:
             ms.append(1000 * (t1 - t0))
     await client.close()
     return {"decoder": "stylegan", **_stats(ms)}
+
+
+async def truth_websocket_latency(server, url: str, steps: int) -> dict:
+    """Press "step" → camera frame with the truth checkbox off and on, alternating, on a fresh
+    highway drive (started from code; the checkbox is ticked over the websocket)."""
+    known = set(server.apps)
+    client = ProtocolClient(url)
+    await client.connect()
+    app = await _new_app(server, known)
+    app.jobs.put(("set_decoder", "stylegan"))
+    app.gui_source.value = "fresh"
+    app.gui_scenario.value, app.gui_seed.value = "highway", 0
+    sent = app.frames_sent
+    app.jobs.put(("start", None))
+    end = time.time() + 120
+    while app.session.state.truth is None or app.frames_sent <= sent:
+        if time.time() > end:
+            raise TimeoutError("the fresh episode did not start in time")
+        await asyncio.sleep(0.05)
+    step_id, image_id = app.gui_step._impl.uuid, app.gui_camera._impl.uuid
+    truth_id = app.gui_truth._impl.uuid
+    ms, shown = {"off": [], "on": []}, False
+    for k in range(steps + 3):
+        for setting in ("off", "on"):
+            if shown != (setting == "on"):  # tick the checkbox; the frame is sent again
+                client.drain()
+                shown = setting == "on"
+                await client.press(truth_id, shown)
+                await client.wait_update(image_id)
+            await asyncio.sleep(0.05)
+            client.drain()
+            t0 = time.perf_counter()
+            await client.press(step_id)
+            t1 = await client.wait_update(image_id)
+            if k >= 3:
+                ms[setting].append(1000 * (t1 - t0))
+    await client.close()
+    return {
+        "decoder": "stylegan",
+        "episode": app.session.state.episode.source,
+        **{setting: _stats(v) for setting, v in ms.items()},
+    }
 
 
 async def memory_with_clients(server, url: str, clients: int, duration: float, play: bool) -> dict:
@@ -297,11 +393,15 @@ def main(argv=None) -> int:
         "loadavg_start": os.getloadavg(),
         "target_stylegan_ms": 50,
         "app_latency": app_latency(server, args.steps),
+        "truth_app_latency": truth_app_latency(server, args.steps),
     }
     url = server.start()
     stop_pages = browser_pages(url, args.browser_pages) if args.browser_pages else None
     try:
         result["websocket_latency"] = asyncio.run(websocket_latency(server, url, args.steps))
+        result["truth_websocket_latency"] = asyncio.run(
+            truth_websocket_latency(server, url, args.steps)
+        )
         result["memory"] = asyncio.run(
             memory_with_clients(server, url, args.clients, args.duration, not args.no_play)
         )
@@ -325,6 +425,14 @@ def main(argv=None) -> int:
         f"median {w['median_ms']:.1f} ms, "
         f"p95 {w['p95_ms']:.1f} ms"
     )
+    ta, tw = result["truth_app_latency"], result["truth_websocket_latency"]
+    for setting in ("off", "on"):
+        r = ta[setting]
+        print(
+            f"truth {setting} [{ta['episode']}]: app median {r['total']['median_ms']:.1f} ms "
+            f"(simulator + IoU {r['truth']['median_ms']:.1f}), websocket median "
+            f"{tw[setting]['median_ms']:.1f} ms, p95 {tw[setting]['p95_ms']:.1f} ms"
+        )
     m = result["memory"]
     print(
         f"RSS with {m['clients']} clients for {m['duration_s']:.0f} s: "

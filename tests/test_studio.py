@@ -289,6 +289,30 @@ def test_warm_up_and_imagine(tiny_dataset, tiny_checkpoint):
     )
 
 
+def test_a_pushed_drive_warms_up_on_the_actions_it_applied(tiny_checkpoint):
+    import dataclasses as dc
+
+    from wmgen.training.checkpoint import load_model
+
+    from wmgen.studio.episodes import drive_fresh, model_batch
+    from wmgen.studio.imagine import warm_up
+
+    model, meta = load_model(tiny_checkpoint)
+    ep = drive_fresh("highway", 5, 8, meta["sensors"], disturb="30@2:3")
+    assert ep.disturbed[2:5].all() and not np.allclose(ep.applied_action[2:5], ep.action[2:5])
+    batch = model_batch(ep, 0, 8)
+    assert torch.equal(batch["applied_action"][0], torch.from_numpy(ep.applied_action))
+    r = warm_up(model, ep, 8)
+    # the posterior's a*_{t-1} is what the drive executed: relabel the pushed frames with the
+    # expert's labels and the warm-up follows the labels instead
+    relabelled = dc.replace(ep, applied_action=ep.action.copy())
+    assert not torch.allclose(warm_up(model, relabelled, 8).states[:, 3:], r.states[:, 3:])
+    obs = model.encode(batch)
+    with torch.no_grad():
+        expected = model.observe(obs, batch["applied_action"], sample=False)
+    assert torch.allclose(expected.states, r.states, atol=1e-6)
+
+
 def test_resolve_decoder_errors(tiny_checkpoint, tmp_path):
     from wmgen.decoders.base import DecoderSpec
     from wmgen.decoders.registry import build_decoder, save_decoder

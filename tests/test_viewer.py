@@ -273,3 +273,99 @@ def test_switching_decoders_changes_frames(model_meta, tiny_dataset):
     assert np.array_equal(s.decoded()[0], a) and not np.array_equal(a, b)
     with pytest.raises(ValueError, match="steps"):
         s.set_decoder("other", steps=0)
+
+
+@pytest.fixture
+def fresh(model_meta):
+    model, meta = model_meta
+    s = ViewerSession(model, {"stylegan": model.decoder}, meta["sensors"], warmup=3)
+    s.start_fresh("highway", seed=3, steps=12)
+    assert s.state.episode.frames == 12  # the expert neither crashed nor left the road
+    return s
+
+
+def _expert(ep, t: int) -> Command:
+    """A manual command that applies exactly the action the drive applied at frame t."""
+    a = ep.applied_action[t]
+    return Command("manual", float(a[0]) * 45.0, float(a[1]))
+
+
+def test_truth_under_the_expert_actions_is_the_drive(fresh):
+    ep = fresh.state.episode
+    for i in range(3):  # warm-up steps: the drive's own frames
+        np.testing.assert_array_equal(fresh.truth(i).rgb, ep.rgb[i])
+    for t in range(2, ep.frames - 1):
+        rec = fresh.step(_expert(ep, t))
+        np.testing.assert_array_equal(fresh.state.steps[-2].applied, ep.applied_action[t])
+        sim = fresh.truth()
+        assert rec.t == t + 1
+        np.testing.assert_array_equal(sim.rgb, ep.rgb[t + 1])
+        np.testing.assert_array_equal(sim.bev, ep.bev[t + 1])
+        np.testing.assert_array_equal(sim.route, ep.route[t + 1])
+        assert not sim.crashed and sim.on_road
+    assert fresh.state.truth.replays == 1  # one fork, stepped along with the imagination
+    f = fresh.frame(truth=True)
+    assert f["truth_rgb"].shape == f["decoded_rgb"].shape
+    assert f["truth_bev"].shape == f["decoded_bev"].shape
+    agreement = fresh.truth_agreement()
+    assert 0.0 <= agreement.miou <= 1.0
+
+
+def test_truth_follows_a_new_branch(fresh):
+    ep = fresh.state.episode
+    fresh.state.truth.checkpoint_every = 2  # replays below start from kept forks too
+    for t in range(2, 7):
+        fresh.step(_expert(ep, t))
+        fresh.truth()
+    kept = fresh.truth(5).rgb
+    fresh.scrub(4)  # t = 4: two imagined steps from the last real step (t = 2)
+    rec = fresh.step(Command("manual", 45.0, -1.0))
+    assert rec.t == 5 and len(fresh.state.branches) == 1
+    np.testing.assert_array_equal(fresh.truth(4).rgb, ep.rgb[4])  # before the branch: unchanged
+    swerved = fresh.truth()
+    assert not np.array_equal(swerved.rgb, ep.rgb[5]) and not np.array_equal(swerved.bev, ep.bev[5])
+    # the same as a fork of its own from the last real frame under the same actions
+    forks = fresh.state.truth.forks
+    world, rng = forks.fork(2)
+    for k in range(2, 5):
+        world.step(fresh.state.steps[k].applied)
+        obs = fresh.state.truth.suite.render(world.scene_state(), ep.appearance, rng)
+    np.testing.assert_array_equal(swerved.rgb, obs["rgb"])
+    np.testing.assert_array_equal(swerved.bev, obs["bev"])
+    fresh.step(Command("policy"))
+    fresh.truth()
+    # the old future again: its truth is the drive's own frames
+    fresh.restore_branch()
+    fresh.state.truth.cache.clear()  # make it replay rather than read the cache
+    replays, simulated = fresh.state.truth.replays, fresh.state.truth.simulated
+    np.testing.assert_array_equal(fresh.truth().rgb, ep.rgb[7])  # from the fork kept at t = 6
+    np.testing.assert_array_equal(fresh.truth(5).rgb, kept)  # from the fork kept at t = 4
+    assert fresh.state.truth.replays == replays + 2
+    assert fresh.state.truth.simulated == simulated + 2  # one step each, not five
+    fresh.reset()
+    fresh.step(_expert(ep, 2))
+    np.testing.assert_array_equal(fresh.truth().bev, ep.bev[3])
+
+
+def test_recorded_episode_has_no_truth(session):
+    assert not session.has_truth
+    with pytest.raises(WmgenError, match="recorded episode has no simulator"):
+        session.truth()
+    session.step()
+    f = session.frame(truth=True)
+    assert f["truth_rgb"] is None and f["truth_bev"] is None
+
+
+def test_truth_readout():
+    from wmgen.viewer.truth import TruthFrame, bev_agreement, readout
+
+    road = np.ones((8, 8), np.uint8)
+    same = bev_agreement(road, road)
+    assert same.miou == 1.0 and same.vehicle_iou is None
+    car = road.copy()
+    car[2:4, 2:4] = 3  # a vehicle only in the decoded raster
+    other = bev_agreement(car, road)
+    assert other.vehicle_iou == 0.0 and other.miou == pytest.approx((60 / 64 + 0.0) / 2)
+    frame = TruthFrame(np.zeros((1, 4, 4, 3), np.uint8), road, road * 0, crashed=True, on_road=True)
+    assert "no vehicle" in readout(same, frame) and "CRASH" in readout(same, frame)
+    assert "vehicle IoU 0.00" in readout(other, frame)

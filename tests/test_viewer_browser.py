@@ -146,3 +146,101 @@ def test_viewer_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
                 browser.close()
     finally:
         app.stop()
+
+
+def _tile_spread(page, src: str, tile: int, tiles: int) -> float:
+    """Standard deviation of the grey levels of tile ``tile`` (of ``tiles`` side by side) of an
+    image, read back from a canvas in the page: ~0 for a flat placeholder, large for a picture."""
+    return page.evaluate(
+        """async ([src, tile, tiles]) => {
+             const img = new Image(); img.src = src; await img.decode();
+             const c = document.createElement('canvas'); c.width = img.naturalWidth;
+             c.height = img.naturalHeight; const g = c.getContext('2d'); g.drawImage(img, 0, 0);
+             const w = Math.floor(c.width / tiles), top = Math.floor(c.height / 4);
+             const d = g.getImageData(tile * w + 4, top, w - 8, c.height - top - 4).data;
+             let s = 0, s2 = 0, n = 0;
+             for (let i = 0; i < d.length; i += 4) {
+               const v = (d[i] + d[i + 1] + d[i + 2]) / 3; s += v; s2 += v * v; n++; }
+             return Math.sqrt(Math.max(0, s2 / n - (s / n) ** 2)); }""",
+        [src, tile, tiles],
+    )
+
+
+def _camera_width(page) -> int:
+    return page.evaluate(
+        "() => [...document.images].filter(i => i.src.startsWith('blob:'))[0].naturalWidth"
+    )
+
+
+def test_truth_toggle_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
+    """The truth checkbox: a recorded episode says it has no simulator; a fresh one shows the
+    simulator's camera and BEV as a third tile and the IoU readout, following each step."""
+    sync_playwright = _playwright()
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    app = ViewerServer(
+        ViewConfig(
+            checkpoint=str(tiny_checkpoint),
+            data=str(tiny_dataset),
+            port=0,
+            export_dir=str(tmp_path / "exports"),
+            fresh_frames=12,
+        )
+    )
+    url = app.start()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"]
+            )
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.set_default_timeout(TIMEOUT_MS)
+                page.goto(url + PAGE_QUERY)
+                _wait_step(page, 3)
+                page.wait_for_function(
+                    "() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 2"
+                )
+                two_tiles = _camera_width(page)
+                (client,) = app.apps.values()
+                assert client.gui_truth.value is False  # off by default
+
+                # a recorded episode: a third, empty tile and the reason in the status
+                page.get_by_label("truth (simulator)").dispatch_event("click")
+                page.wait_for_function(
+                    "() => document.body.innerText.includes('recorded episode has no simulator')"
+                )
+                page.wait_for_function(
+                    "w => [...document.images].filter(i => i.src.startsWith('blob:'))[0]"
+                    ".naturalWidth > 1.4 * w",
+                    arg=two_tiles,
+                )
+                assert _tile_spread(page, _frames(page)[0], 2, 3) < 20
+
+                # a fresh drive: the simulator's frames and the IoU readout
+                client.gui_source.value = "fresh"
+                page.get_by_text("Episode", exact=True).dispatch_event("click")  # open the folder
+                _press(page, "start episode")
+                page.wait_for_function(
+                    "() => document.body.innerText.includes('fresh:highway')"
+                    " && document.body.innerText.includes('truth (simulator): BEV mIoU')"
+                )
+                _wait_step(page, 3)
+                before = _frames(page)[0]
+                _press(page, "◀ left")
+                _wait_step(page, 4)
+                page.wait_for_function(
+                    "old => ![...document.images].some(i => i.src === old)", arg=before
+                )
+                text = page.inner_text("body")
+                assert "truth (simulator): BEV mIoU" in text and "vehicle IoU" in text
+                camera, bev = _frames(page)[:2]
+                # simulated pictures in the third tiles, not flat placeholders
+                assert _tile_spread(page, camera, 2, 3) > 20 and _tile_spread(page, bev, 2, 3) > 20
+                s = client.session
+                assert s.current.t == 4 and s.state.truth.cache.get(s.current.uid) is not None
+                page.screenshot(path=str(tmp_path / "truth.png"))
+            finally:
+                browser.close()
+    finally:
+        app.stop()

@@ -30,7 +30,7 @@ class ReconstructionLogger:
         was_training = model.training
         model.eval()
         one = {k: v[:1] if torch.is_tensor(v) else v for k, v in batch.items()}
-        rollout = model.observe(model.encode(one), one["action"], sample=False)
+        rollout = model.observe(model.encode(one), one.get("applied_action", one["action"]), sample=False)
         out = model.decode(rollout)
         model.train(was_training)
         real = (one["rgb"][0, :, 0].permute(0, 2, 3, 1).cpu().numpy() * 255).astype(np.uint8)  # (T, H, W, 3)

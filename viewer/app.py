@@ -27,6 +27,12 @@ the real frame given the imagined history), the ego pose (real: recorded; imagin
 
 Frames: camera RGB (NCAM, H, W, 3) uint8 and BEV class ids (Hb, Wb), decoded from
 z_t = [s_t, H_{t-1}] by the chosen decoder and cached per (decoder, steps, index).
+
+Truth (fresh episodes only): ``truth(i)`` is what the simulator does under the same applied
+actions — a fork of the drive's world at the last real step, stepped with the applied
+actions since (``viewer.truth``); ``truth_agreement(i)`` scores the decoded BEV against it.
+A recorded episode has no simulator: ``has_truth`` is False and ``truth`` raises.
+
 Not thread-safe: the server gives each client its own session and worker thread.
 """
 
@@ -112,6 +118,7 @@ class SessionState:
     decoder: str = "stylegan"
     diffusion_steps: int | None = None
     cache: dict = field(default_factory=dict)  # (decoder, steps, record uid) -> (rgb, bev)
+    truth: object | None = None  # viewer.truth.SimulatorTruth of a fresh episode, else None
 
 
 class ViewerSession:
@@ -143,14 +150,22 @@ class ViewerSession:
 
     def start_fresh(self, scenario: str = "highway", seed: int = 0, steps: int = 60,
                     appearance: str | None = None) -> None:  # fmt: skip
-        """Drive ``scenario``/``seed`` with the expert now (``steps`` real frames) and warm up."""
-        from wmgen.studio.episodes import drive_fresh
+        """Drive ``scenario``/``seed`` with the expert now (``steps`` real frames) and warm up;
+        the world is snapshotted at each warm-up frame for ``truth``."""
+        from wmgen.viewer.truth import SimulatorTruth
+
+        from wmgen.fidelity.fork import DriveForks
 
         if self.sensors is None:
             raise WmgenError(
                 "the checkpoint has no sensor config: a fresh drive cannot be rendered for it"
             )
-        self._start(drive_fresh(scenario, seed, max(steps, self.warmup), self.sensors, appearance))
+        frames = max(steps, self.warmup)
+        forks = DriveForks(
+            scenario, seed, appearance or "clear", self.sensors, list(range(self.warmup)), frames
+        )
+        self._start(forks.episode)
+        self.state.truth = SimulatorTruth(forks, self.sensors, max_cached=4 * MAX_STEPS)
 
     @torch.no_grad()
     def _start(self, ep) -> None:
@@ -166,10 +181,12 @@ class ViewerSession:
         batch = model_batch(ep)
         obs = self.model.encode(batch)  # (1, T, O)
         w = self.warmup
-        roll = self.model.observe(obs[:, :w], batch["action"][:, :w], sample=False)
+        roll = self.model.observe(obs[:, :w], batch["applied_action"][:, :w], sample=False)  # what the drive executed
         kl = gaussian_kl(roll.posterior, roll.prior)[0]  # (w,)
         st = self.state
-        st.episode, st.obs, st.warmup, st.cache = ep, obs, w, {}
+        if st.truth is not None:
+            st.truth.close()
+        st.episode, st.obs, st.warmup, st.cache, st.truth = ep, obs, w, {}, None
         st.branches, st.pending = [], []
         st.steps = [
             StepRecord(
@@ -349,10 +366,11 @@ class ViewerSession:
         ep = st.episode
         return (ep.rgb[t], ep.bev[t]) if t < ep.frames else (None, None)
 
-    def frame(self, i: int | None = None) -> dict:
+    def frame(self, i: int | None = None, truth: bool = False) -> dict:
         """Pictures of step ``i`` (default the cursor): decoded_rgb, decoded_bev, real_rgb,
         real_bev as (h, w, 3) uint8 (real ones None past the recording; cameras side by side,
-        the route blended into the real BEV)."""
+        the route blended into the real BEV). With ``truth`` also truth_rgb and truth_bev,
+        the simulator's (None for a recorded episode)."""
         from wmgen.studio.render import camera_strip
 
         st = self._need_episode()
@@ -360,12 +378,17 @@ class ViewerSession:
         rgb, bev = self.decoded(i)
         real_rgb, real_bev = self.real(i)
         route = st.episode.route[st.steps[i].t] if st.steps[i].t < st.episode.frames else None
-        return {
+        out = {
             "decoded_rgb": camera_strip(rgb),
             "decoded_bev": fr.colour_bev(bev),
             "real_rgb": None if real_rgb is None else camera_strip(real_rgb),
             "real_bev": None if real_bev is None else fr.colour_bev(real_bev, route),
         }
+        if truth:
+            sim = self.truth(i) if self.has_truth else None
+            out["truth_rgb"] = None if sim is None else camera_strip(sim.rgb)
+            out["truth_bev"] = None if sim is None else fr.colour_bev(sim.bev, sim.route)
+        return out
 
     def panel(self, i: int | None = None, size: int = 160) -> np.ndarray:
         """Step ``i`` as one studio ``frame_panel``: real camera | decoded RGB | real BEV | decoded
@@ -396,6 +419,29 @@ class ViewerSession:
             caption=caption,
             size=size,
         )
+
+    # ------------------------------------------------------------------ truth
+
+    @property
+    def has_truth(self) -> bool:
+        """Whether the episode has a simulator to compare with (fresh drives do)."""
+        return self._need_episode().truth is not None
+
+    def truth(self, i: int | None = None):
+        """The simulator at step ``i`` (default the cursor) under the timeline's applied
+        actions: a ``viewer.truth.TruthFrame`` (rgb, bev, route, crashed, on_road)."""
+        from wmgen.viewer.truth import UNAVAILABLE
+
+        st = self._need_episode()
+        if st.truth is None:
+            raise WmgenError(UNAVAILABLE)
+        return st.truth.frame(st.steps, st.cursor if i is None else i)
+
+    def truth_agreement(self, i: int | None = None):
+        """The decoded BEV of step ``i`` against the simulated one (a ``BevAgreement``)."""
+        from wmgen.viewer.truth import bev_agreement
+
+        return bev_agreement(self.decoded(i)[1], self.truth(i).bev)
 
     def path(self, i: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Ego-frame (at step ``i``) paths (N, 2) [m]: the timeline's (warm-up + imagined) and the

@@ -65,10 +65,17 @@ def upscale_nearest(img: np.ndarray, factor: int) -> np.ndarray:
 
 
 def pair(
-    real: np.ndarray | None, decoded: np.ndarray, height: int, what: str, decoder: str
+    real: np.ndarray | None,
+    decoded: np.ndarray,
+    height: int,
+    what: str,
+    decoder: str,
+    truth: np.ndarray | str | None = None,
 ) -> np.ndarray:
     """Real | decoded side by side, each labelled and upscaled to ``height`` px (studio.render
-    tiles); a missing real frame (imagination past the recording) is a grey placeholder."""
+    tiles); a missing real frame (imagination past the recording) is a grey placeholder.
+    ``truth``, when given, is a third tile: the simulator's frame, or a str saying why there
+    is none (shown on a placeholder)."""
     from wmgen.studio.render import grid, labelled, placeholder, upscale
 
     dec = upscale(decoded, height)
@@ -77,11 +84,14 @@ def pair(
         if real is not None
         else placeholder(height, dec.shape[1], "no real frame")
     )
-    return grid(
-        [labelled(real_tile, f"real {what}"), labelled(dec, f"decoded {what} ({decoder})")],
-        columns=2,
-        gap=4,
-    )
+    tiles = [labelled(real_tile, f"real {what}"), labelled(dec, f"decoded {what} ({decoder})")]
+    if truth is not None:
+        if isinstance(truth, str):
+            sim = placeholder(height, dec.shape[1], truth)
+        else:
+            sim = upscale(truth, height)
+        tiles.append(labelled(sim, f"simulator {what}"))
+    return grid(tiles, columns=len(tiles), gap=4)
 
 
 def draw_path(

@@ -11,6 +11,11 @@ the session, then pushes the frames as JPEG (``gui.add_image(format="jpeg")``) a
 the scene in one ``client.atomic()`` batch. ``serve_forever()`` returns on SIGTERM or
 Ctrl-C after ``stop()``.
 
+The "truth (simulator)" checkbox (off by default: the simulator's step costs more than the
+model's) adds a third tile to the camera and BEV images, the simulator under the same
+applied actions (``ViewerSession.truth``), and the BEV IoU of the decoded frame against it
+to the status; a recorded episode says it has no simulator.
+
 3D scene (ego frame of the step under the cursor: x forward, y left, z up, metres):
 the decoded BEV as a textured plane on the ground, the ego as a box at the origin,
 the timeline's ego path in magenta (warm-up = recorded poses, imagined steps = the
@@ -33,6 +38,7 @@ from pathlib import Path
 import numpy as np
 from wmgen.viewer import frames as fr
 from wmgen.viewer.app import PUSH_DEG, TAPS, Command, ViewerSession
+from wmgen.viewer.truth import UNAVAILABLE, readout
 
 from wmgen.errors import WmgenError
 
@@ -208,6 +214,11 @@ class ClientApp:
         gui, o = self.client.gui, self.owner
         gui.configure_theme(control_width="large")
         self.gui_status = gui.add_markdown("**starting…**")
+        self.gui_truth = gui.add_checkbox(
+            "truth (simulator)",
+            False,
+            hint="show what the simulator does under the same applied actions (fresh episodes)",
+        )
         blank = np.zeros((self.cfg.image_height, 2 * self.cfg.image_height, 3), np.uint8)
         q = self.cfg.jpeg_quality
         self.gui_camera = gui.add_image(blank, label="camera", format="jpeg", jpeg_quality=q)
@@ -280,6 +291,7 @@ class ClientApp:
         self.gui_export.on_click(lambda e: put(("export", e.target.value)))
         self.gui_decoder.on_update(lambda _: put(("decoder", None)))
         self.gui_dsteps.on_update(lambda _: put(("decoder", None)))
+        self.gui_truth.on_update(lambda _: put(("truth", None)))
 
         def scrub(e) -> None:
             if e.client is not None:  # a person moved it (server-side updates have no client)
@@ -367,6 +379,8 @@ class ClientApp:
             s.restore_branch()
         elif kind == "reset":
             s.reset()
+        elif kind == "truth":
+            pass  # the checkbox changed: the frame is rendered again below, with or without truth
         elif kind == "set_decoder":  # from code (benchmark): select a decoder by name
             self.gui_decoder.value = arg
         elif kind == "decoder":
@@ -387,14 +401,23 @@ class ClientApp:
         if s.state.episode is None:
             return
         st, rec = s.state, s.current
-        f = s.frame()
+        show_truth = bool(self.gui_truth.value)
+        f = s.frame(truth=show_truth)
         imagined, recorded = s.path()
         bev_cfg = _bev_config(self.owner.meta.get("sensors"), st.episode.bev.shape[1])
         dec_bev = fr.draw_path(
             fr.upscale_nearest(f["decoded_bev"], 4), bev_cfg, imagined, colour=(255, 0, 255)
         )
-        cam = fr.pair(f["real_rgb"], f["decoded_rgb"], h, "camera", st.decoder)
-        bev = fr.pair(f["real_bev"], dec_bev, h, "BEV", st.decoder)
+        truth_cam = truth_bev = None
+        truth_line = ""
+        if show_truth and s.has_truth:
+            truth_cam, truth_bev = f["truth_rgb"], f["truth_bev"]
+            truth_line = f"\n\ntruth (simulator): {readout(s.truth_agreement(), s.truth())}"
+        elif show_truth:
+            truth_cam = truth_bev = "no simulator"
+            truth_line = f"\n\n{UNAVAILABLE}"
+        cam = fr.pair(f["real_rgb"], f["decoded_rgb"], h, "camera", st.decoder, truth_cam)
+        bev = fr.pair(f["real_bev"], dec_bev, h, "BEV", st.decoder, truth_bev)
         a = rec.applied
         applied = "—" if a is None else f"{a[0] * 45:+.0f}°, {a[1]:+.2f}"
         kl = "—" if math.isnan(rec.kl) else f"{rec.kl:.2f} nats"
@@ -407,6 +430,7 @@ class ClientApp:
             f"prior std {rec.prior_std:.3f} · KL(q‖p) {kl} · speed {rec.speed:.1f} m/s\n\n"
             f"episode `{st.episode.source}` ({st.episode.frames} real frames, warm-up {st.warmup})"
             f" · branches kept {len(st.branches)}"
+            f"{truth_line}"
         )
         extent = bev_cfg.size * bev_cfg.resolution
         with self.client.atomic():
