@@ -13,7 +13,7 @@
 #       "wm"/"bc" are the shipped study rows, "a+b" pools training seeds (each drive averaged);
 #       a condition either row lacks is listed as not evaluated
 #
-# Example, the session-7 RGB x30 pair (docs/results.md):
+# Example, the RGB x30 pair of the factor table (docs/results.md):
 #   DEC="--set decoder_config.spatial_input=true --set decoder_config.skip=true \
 #        --set decoder_config.equalized_lr=false --set decoder_config.data_prior=true \
 #        --set decoder_config.rgb_weight=30"

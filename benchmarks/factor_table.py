@@ -1,4 +1,4 @@
-"""One table of the covariate-shift study's ablations: every factor issue #4 names.
+"""One table of the covariate-shift study's ablations: every factor of the method it ablates.
 
 Each row is one training setting of the world model, trained by `benchmarks/ablation.sh train`
 (or shipped) and driven under the study's conditions by `benchmarks/ablation.sh eval`; its
@@ -42,18 +42,18 @@ FACTORS: tuple[tuple[str, str, str], ...] = (
     ("switching probability", "p = 0 (never continue from the prior)", "wm-switch0+wm-switch0-seed1"),
     ("switching probability", "p = 0.5", "wm-switch0.5+wm-switch0.5-seed1+wm-switch0.5-seed2"),
     ("switching probability", "p = 1 (the prior after the first frame)", "wm-switch1"),
-    ("KL weight", "KL × 1, in the representation too (session 2's shipped WM)", "wm-kl1"),
-    ("KL weight", "KL × 0.01, in the representation too (session 3's shipped WM)", "wm-kl001"),
+    ("KL weight", "KL × 1, in the representation too", "wm-kl1"),
+    ("KL weight", "KL × 0.01, in the representation too", "wm-kl001"),
     ("KL weight", "KL × 0.001, in the representation too", "klw001"),
     ("free nats", "16 free nats per step on the dynamics KL (shipped: 0)", "wm-fn16+wm-fn16-seed1"),
     ("horizon", "24-frame episodes, 4 per step (same frames per step)", "wm-h24+wm-h24-seed1"),
     ("data size", "128 drives", "wm-data128"),
     ("data size", "512 drives", "wm-data512+wm-data512-seed1"),
     ("model size", "4 scene queries, o/s/H/GRU 256 wide (3.1 M parameters, shipped 2.0 M)", "wm-wide"),
-    ("beyond them: recoveries in the data", "every training drive pushed, the expert's corrections as labels: BC (session 6)", "push-bc"),
-    ("beyond them: recoveries in the data", "the same data: world model, prior on the applied action (session 6)", "push-wm-applied"),
-    ("beyond them: the RGB weight", "RGB × 30 with session 6's decoder options: BC (sessions 7–8)", "recon-rgb30-bc+recon-rgb30-bc-seed1"),
-    ("beyond them: the RGB weight", "the same: world model (sessions 7–8)", "recon-rgb30-wm+recon-rgb30-wm-seed1"),
+    ("beyond them: recoveries in the data", "every training drive pushed, the expert's corrections as labels: BC", "push-bc"),
+    ("beyond them: recoveries in the data", "the same data: world model, prior on the applied action", "push-wm-applied"),
+    ("beyond them: the RGB weight", "RGB × 30 with the decoder's layout options: BC", "recon-rgb30-bc+recon-rgb30-bc-seed1"),
+    ("beyond them: the RGB weight", "the same: world model", "recon-rgb30-wm+recon-rgb30-wm-seed1"),
 )
 
 

@@ -28,7 +28,7 @@ def table_rows(stdout: str) -> dict[str, list[str]]:
 
 
 def test_compare_pairs_the_committed_rows_per_condition():
-    # the session-7 RGB x30 pair, committed under benchmarks/results/ablations
+    # the RGB x30 pair (BC and world model), committed under benchmarks/results/ablations
     proc = ablation("compare", "recon-rgb30-bc", "recon-rgb30-wm")
     assert proc.returncode == 0, proc.stderr
     rows = table_rows(proc.stdout)

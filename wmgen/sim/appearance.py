@@ -1,6 +1,6 @@
 """Appearance variants ("weathers") of the camera image: palette, lighting, fog, noise.
 
-They stand in for CARLA's weathers (DESIGN.md §4): the geometry of a frame is
+They stand in for CARLA's weathers: the geometry of a frame is
 the same under every appearance, only its look changes. ``TRAIN_APPEARANCES``
 are used for collection; ``HELDOUT_APPEARANCES`` look clearly different and are
 kept for evaluation. Colours are RGB in 0..255.

@@ -144,7 +144,7 @@ SENSOR_PRESETS: dict[str, SensorConfig] = {
     "tiny": SensorConfig(cameras=(CameraConfig(width=32, height=32),), bev=BEVConfig(size=32, resolution=1.0)),
     # CPU training in under an hour
     "small": SensorConfig(cameras=(CameraConfig(width=64, height=64),), bev=BEVConfig(size=64, resolution=0.5)),
-    # ``small`` that sees the car the expert brakes for (docs/results.md, session 5). On the
+    # ``small`` that sees the car the expert brakes for (docs/results.md, "Why"). On the
     # highway that car is a median 57 m ahead (quartiles 53-67 m; benchmarks/expert_lookahead.py):
     # 1 px wide in the 90° camera and beyond the small BEV's 24 m. A second, 30° camera pitched
     # to the horizon draws it 4 px wide, and a BEV at 1.25 m/px with the ego low in it reaches

@@ -1,6 +1,7 @@
-"""The privileged expert: reads the simulator state and drives (DESIGN.md §4).
+"""The privileged expert: reads the simulator state and drives.
 
-Recipe (measured in the probe, see /work/shared/PROBE.md):
+Recipe (pure IDM does not yield at merges and crossings, hence the yield rule of step 2;
+``benchmarks/bench_expert.py`` measures the result, ``benchmarks/results/expert.md``):
 
 1. A persistent *shadow* ``IDMVehicle`` is synced to the ego's pose and speed and
    put in the ego's place in ``road.vehicles`` while it decides (so the ego is not
