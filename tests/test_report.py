@@ -16,10 +16,13 @@ import pytest
 from wmgen.cli import main
 from wmgen.report import analysis
 
-SECTIONS = ("summary", "drives", "reconstruction", "surprise", "counterfactuals", "collisions", "closed_loop",
-            "provenance")
+SECTIONS = ("summary", "drives", "reconstruction", "surprise", "counterfactuals", "collisions", "fidelity",
+            "closed_loop", "provenance")
+# the fidelity run: one drive, 4 plans (4 forks), horizons up to 1 s (10 frames after the start)
 SMALL = ["--scenarios", "highway", "--seeds", "1", "--steps", "20", "--warmup", "6", "--horizon", "8",
-         "--real-steps", "16", "--eval-steps", "16", "--quiet"]
+         "--real-steps", "16", "--eval-steps", "16", "--fidelity-drives", "1", "--fidelity-horizons", "0.5,1",
+         "--quiet"]
+FIDELITY_CLIPS = 3
 
 
 @pytest.fixture(scope="module")
@@ -116,19 +119,106 @@ def test_page_is_self_contained(tiny_report):
     assert not re.search(r"https?://|<link|<script|@import|url\(", text)
 
 
-def test_videos_are_webm_that_decode(tiny_report, tmp_path):
+def _webm_frames(uri: str, path: Path) -> tuple[int, int]:
+    """(frames, width) of a WebM data URI, decoded with OpenCV."""
     import cv2
 
+    path.write_bytes(base64.b64decode(uri.split(",", 1)[1]))
+    cap = cv2.VideoCapture(str(path))
+    frames, width = 0, 0
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            return frames, width
+        frames, width = frames + 1, img.shape[1]
+
+
+def test_videos_are_webm_that_decode(tiny_report, tmp_path):
     html, _ = tiny_report
     uris = [a["src"] for t, a in _parse(html).tags if t == "source"]
-    assert len(uris) == 4  # one per push
-    clip = tmp_path / "clip.webm"
-    clip.write_bytes(base64.b64decode(uris[1].split(",", 1)[1]))
-    cap = cv2.VideoCapture(str(clip))
-    frames = 0
-    while cap.read()[0]:
-        frames += 1
-    assert frames == 8  # the horizon
+    assert len(uris) == 4 + FIDELITY_CLIPS  # one per push, then the worst forks (sections in page order)
+    assert _webm_frames(uris[1], tmp_path / "push.webm")[0] == 8  # the horizon
+    frames, width = _webm_frames(uris[4], tmp_path / "fork.webm")
+    assert frames == 11  # the last real frame and 1 s at 10 Hz
+    assert width >= 4 * 2 * 32  # four 32-px tiles (two cameras, two BEVs), each at least doubled
+
+
+def _section_html(html: Path, sid: str) -> str:
+    m = re.search(rf'<section id="{sid}">(.*?)</section>', html.read_text(), re.DOTALL)
+    assert m, sid
+    return m.group(1)
+
+
+def test_fidelity_section_scores_imagination_against_the_simulator(tiny_report):
+    html, report = tiny_report
+    sec = report["sections"]["fidelity"]
+    assert sec["available"] and sec["forks"] == 4 and sec["drives"] == 1
+    assert [h["label"] for h in sec["horizons"]] == ["0.5", "1"] and [h["steps"] for h in sec["horizons"]] == [5, 10]
+    for h in sec["horizons"]:
+        assert set(h["predictors"]) == {"model", "frozen", "ego_warp"}
+        for s in h["predictors"].values():
+            assert s["n"] == 4 and s["psnr_db"] > 0 and 0.0 <= s["miou"] <= 1.0
+    assert [c["label"] for c in sec["collision"]] == ["0.5", "1"]
+    for c in sec["collision"]:
+        assert c["forks"] == 4 and set(c["predictors"]) == {"model", "frozen", "ego_warp", "truth"}
+    assert [r["plan"] for r in sec["per_plan"]] == ["replay", "push-left", "push-right", "ram"]
+    assert all(0 <= r["left_road"] <= r["forks"] == 1 for r in sec["per_plan"])
+    assert len(sec["worst"]) == FIDELITY_CLIPS
+    mious = [w["miou"]["model"] for w in sec["worst"]]
+    assert mious == sorted(mious)  # the worst first
+    assert sec["verdict"].startswith("At 1 s, over 4 forks,") and sec["verdict"].endswith(".")
+    # report.json carries numbers only: no frames, no per-fork readings
+    text = json.dumps(sec)
+    assert len(text) < 20_000 and "fork_records" not in text and "rgb" not in text
+    body = _section_html(html, "fidelity")
+    assert "Verdict:" in body and body.count('type="video/webm"') == FIDELITY_CLIPS
+    assert body.count("data:image/png;base64,") == 1  # the per-horizon curves
+    assert 'data-key="sections.fidelity.horizons.1.predictors.model.vehicle_iou"' in body
+    assert 'data-key="sections.fidelity.collision.1.predictors.model.recall"' in body
+
+
+def test_no_fidelity_skips_the_section(tiny_checkpoint, tmp_path):
+    out = tmp_path / "r.html"
+    args = ["--scenarios", "highway", "--seeds", "1", "--steps", "12", "--warmup", "4", "--horizon", "4",
+            "--real-steps", "8", "--no-eval", "--no-fidelity", "--quiet"]
+    assert main(["report", "--checkpoint", str(tiny_checkpoint), "--out", str(out), *args]) == 0
+    sec = json.loads(out.with_suffix(".json").read_text())["sections"]["fidelity"]
+    assert not sec["available"] and "--no-fidelity" in sec["note"]
+    assert "video" not in _section_html(out, "fidelity")
+
+
+def test_fidelity_options_are_checked_before_the_report_runs(tiny_checkpoint, tmp_path, capsys):
+    args = ["report", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r.html")]
+    assert main([*args, "--fidelity-plans", "replay,nope"]) == 2
+    assert "unknown plan 'nope'" in capsys.readouterr().err
+    assert main([*args, "--fidelity-horizons", "0"]) == 2
+    assert "--fidelity-horizons must be seconds > 0" in capsys.readouterr().err
+
+
+def test_fidelity_verdict_reads_the_numbers():
+    from wmgen.report.fidelity import findings, verdict
+
+    def row(label, model, frozen, ego):
+        return {"label": label, "horizon_s": float(label), "predictors": {
+            name: {"n": 40, "vehicle_iou": v, "miou": m} for name, (v, m) in
+            (("model", model), ("frozen", frozen), ("ego_warp", ego))}}
+
+    def crash(crashed, tp, fp, fn):
+        return {"label": "3", "crashed": crashed, "predictors": {"model": {"tp": tp, "fp": fp, "fn": fn}}}
+
+    rows = [row("0.5", (0.5, 0.6), (0.4, 0.6), (0.4, 0.7)), row("1", (0.3, 0.5), (0.2, 0.5), (0.2, 0.6)),
+            row("3", (0.1, 0.4), (0.2, 0.4), (0.1, 0.5))]
+    text = verdict(rows, [crash(0, 0, 0, 0)], 40)
+    assert text.startswith("At 1 s, over 40 forks, the imagined vehicles overlap the simulator's better than")
+    assert "further from the simulator's than the static-world ego-warp" in text
+    assert "no fork crashed within 3 s" in text and "first look" not in text
+    assert findings(rows, [crash(0, 0, 0, 0)]) == []
+    worse = [row("1", (0.1, 0.7), (0.2, 0.5), (0.2, 0.6))]
+    text = verdict(worse, [crash(4, 1, 2, 3)], 8)
+    assert "no better than the frozen last frame" in text and "closer to" in text
+    assert "of the 4 fork(s) that crashed within 3 s the model foresaw 1, with 2 false alarm(s)" in text
+    assert text.endswith("(8 forks: a first look, not a measurement).")
+    assert len(findings(worse, [crash(4, 1, 2, 3)])) == 3  # vehicles, missed crashes, false alarms
 
 
 def test_page_opens_in_headless_chromium(tiny_report):
@@ -152,9 +242,16 @@ def test_page_opens_in_headless_chromium(tiny_report):
                 "() => Array.from(document.querySelectorAll('video')).every(v => v.readyState >= 1)", timeout=20_000)
             vids = page.evaluate("""() => Array.from(document.querySelectorAll('video')).map(v => ({
                 play: v.canPlayType('video/webm'), dur: v.duration, w: v.videoWidth, err: v.error && v.error.code}))""")
-            assert len(vids) == 4
+            assert len(vids) == 4 + FIDELITY_CLIPS
             for v in vids:
                 assert v["play"] in ("maybe", "probably") and v["err"] is None and v["dur"] > 0 and v["w"] > 0
+            # the fidelity section: its curves and its clips (imagined | simulated) load
+            assert page.locator("section#fidelity video").count() == FIDELITY_CLIPS
+            assert page.evaluate("() => document.querySelector('section#fidelity img').naturalWidth") > 0
+            widths = page.evaluate(
+                "() => Array.from(document.querySelectorAll('section#fidelity video')).map(v => v.videoWidth)")
+            assert all(w >= 4 * 2 * 32 for w in widths), widths
+            assert "Verdict:" in page.inner_text("section#fidelity")
             assert all(u.startswith(("file://", "data:")) for u in requests), requests
         finally:
             browser.close()
@@ -171,7 +268,7 @@ def test_bc_checkpoint_says_there_is_no_prior(tiny_dataset, tmp_path):
     args = ["--scenarios", "highway", "--seeds", "1", "--steps", "12", "--warmup", "4", "--no-eval", "--quiet"]
     assert main(["report", "--checkpoint", str(run), "--out", str(out), *args]) == 0
     report = json.loads(out.with_suffix(".json").read_text())
-    for sid in ("surprise", "counterfactuals", "collisions"):
+    for sid in ("surprise", "counterfactuals", "collisions", "fidelity"):
         sec = report["sections"][sid]
         assert not sec["available"] and "no prior" in sec["note"]
     assert report["sections"]["reconstruction"]["available"]

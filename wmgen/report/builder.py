@@ -4,8 +4,9 @@ Steps (one tqdm bar over them): load the checkpoint and its decoder; gather held
 drives (fresh expert drives on evaluation seeds ``EVAL_SEED_BASE + 100·scenario + k``,
 never used in training, or the drives of ``--data``) and the same drives re-rendered
 under the held-out appearances; filter each with the posterior and decode it; then the
-sections (reconstruction, surprise, counterfactuals, predicted collisions, closed loop,
-provenance), the one-screen summary, ``report.json`` and the self-contained HTML.
+sections (reconstruction, surprise, counterfactuals, predicted collisions, imagination
+against the simulator, closed loop, provenance), the one-screen summary, ``report.json`` and
+the self-contained HTML.
 
 The returned dict is exactly what ``report.json`` holds (no images); the HTML shows the
 same numbers (each one carries its JSON path in a ``data-key`` attribute).
@@ -46,11 +47,16 @@ class ReportConfig:
     collision_stride: int = 20  # extra policy imaginations start every this many real frames
     frames_shown: int = 4  # reconstruction frames shown per drive
     top_surprise: int = 4  # most surprising frames shown
+    fidelity: bool = True  # the "Is imagination faithful?" section (wmgen.report.fidelity)
+    fidelity_drives: int = 2  # its fresh drives per scenario, one fork start each
+    fidelity_plans: tuple[str, ...] = ("replay", "push-left", "push-right", "ram")  # wmgen.fidelity.plans
+    fidelity_horizons: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0)  # seconds after the fork's last real frame
+    fidelity_clips: int = 3  # forks with the lowest model mIoU at the longest horizon shown as clips
     progress: bool = True
 
     def __post_init__(self) -> None:
         for name in ("seeds", "steps", "warmup", "horizon", "real_steps", "eval_steps", "data_drives",
-                     "collision_stride", "frames_shown"):
+                     "collision_stride", "frames_shown", "fidelity_drives"):
             if getattr(self, name) < 1:
                 raise ValueError(f"report: --{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.steps <= self.warmup:
@@ -59,6 +65,14 @@ class ReportConfig:
             raise ValueError(f"report: --out must be an .html file, got {self.out!r}")
         if not self.scenarios:
             raise ValueError("report: --scenarios must name at least one scenario")
+        if self.fidelity_clips < 0:
+            raise ValueError(f"report: --fidelity-clips must be >= 0, got {self.fidelity_clips}")
+        if self.fidelity:
+            from wmgen.report.fidelity import fidelity_config
+
+            if not self.fidelity_horizons or min(self.fidelity_horizons) <= 0:
+                raise ValueError(f"report: --fidelity-horizons must be seconds > 0, got {self.fidelity_horizons}")
+            fidelity_config(self).plan_objects()  # the fidelity run's own checks fail now, not sections later
 
 
 @dataclass
@@ -157,7 +171,7 @@ def gather_episodes(ctx: Context) -> None:
 
 
 def _sections():
-    from wmgen.report import counterfactual, sections
+    from wmgen.report import counterfactual, fidelity, sections
 
     return [
         ("Real drives: filtering and decoding", gather_episodes),
@@ -165,6 +179,7 @@ def _sections():
         ("Surprise (posterior/prior KL)", sections.surprise),
         ("Counterfactuals", counterfactual.counterfactuals),
         ("Predicted collisions", counterfactual.collisions),
+        ("Is imagination faithful?", fidelity.fidelity),
         ("Closed-loop metrics", sections.closed_loop),
         ("Provenance", sections.provenance),
     ]

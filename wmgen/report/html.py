@@ -15,7 +15,8 @@ from pathlib import Path
 from wmgen.fileio import atomic_write_text
 
 SUMMARY_PER_SECTION = 3
-SECTION_ORDER = ("reconstruction", "surprise", "counterfactuals", "collisions", "closed_loop", "provenance")
+SECTION_ORDER = ("reconstruction", "surprise", "counterfactuals", "collisions", "fidelity", "closed_loop",
+                 "provenance")
 
 _CSS = """
 body{font:14px/1.45 system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#1d232a;background:#f4f5f7}

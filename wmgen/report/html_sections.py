@@ -79,6 +79,64 @@ def collisions(sec: dict, page) -> str:
                           "covered in real start frame", "reliable"], rows)
 
 
+def fidelity(sec: dict, page) -> str:
+    from wmgen.fidelity.table import PREDICTOR_NAMES
+    from wmgen.report.fidelity import LABELS
+
+    p = "sections.fidelity"
+    preds = ("model", "frozen", "ego_warp")
+    last = sec["horizons"][-1]["label"]
+    text = (f'<p><b>Verdict:</b> {esc(sec["verdict"])}</p>'
+            f"<p>{page.num(p + '.forks')} forks from {page.num(p + '.drives')} fresh drive(s), plans "
+            f"{esc(', '.join(sec['plans']))}; this section took {page.num(p + '.wall_s', 0)} s.</p>")
+    metrics = (("vehicle_iou", "vehicle IoU", 3), ("miou", "mIoU", 3), ("psnr_db", "PSNR dB", 2),
+               ("ssim", "SSIM", 3))
+    rows = []
+    for i, h in enumerate(sec["horizons"]):
+        q = f"{p}.horizons.{i}.predictors"
+        rows.append([f"{esc(h['label'])} s", page.num(q + ".model.n")]
+                    + [page.num(f"{q}.{n}.{key}", digits) for key, _, digits in metrics for n in preds])
+    head = ["horizon", "forks"] + [f"{title}: model" if n == "model" else LABELS[n]
+                                   for _, title, _ in metrics for n in preds]
+    scores = _table(head, rows)
+    crashed = sum(c["crashed"] for c in sec["collision"])
+    none = ("" if crashed else f"<p><b>No fork crashed</b> within {esc(last)} s in the simulator: precision and "
+            "recall have no crash to be measured against; only false alarms (FP) can show.</p>")
+    rows = []
+    for i, c in enumerate(sec["collision"]):
+        q = f"{p}.collision.{i}"
+        cells = [f"{esc(c['label'])} s", page.num(q + ".forks"), page.num(q + ".crashed")]
+        for name in (*preds, "truth"):
+            r = f"{q}.predictors.{name}"
+            cells.append(f"{page.num(r + '.precision', 2)} / {page.num(r + '.recall', 2)} <span class=\"thr\">"
+                         f"(TP {page.num(r + '.tp')}, FP {page.num(r + '.fp')}, FN {page.num(r + '.fn')})</span>")
+        rows.append(cells)
+    head = ["horizon", "forks", "crashed"] + [f"{PREDICTOR_NAMES[n]}: precision / recall" for n in (*preds, "truth")]
+    collision = _table(head, rows)
+    rows = []
+    for i, r in enumerate(sec["per_plan"]):
+        q = f"{p}.per_plan.{i}"
+        rows.append([esc(r["plan"]), page.num(q + ".forks"), page.num(q + ".left_road")]
+                    + [page.num(f"{q}.predictors.{n}.vehicle_iou", 3) for n in preds]
+                    + [page.num(f"{q}.predictors.{n}.miou", 3) for n in preds])
+    plans = _table(["plan", "forks", "simulated ego left the road"]
+                   + [f"{title}: model" if n == "model" else LABELS[n] for title in ("vehicle IoU", "mIoU")
+                      for n in preds], rows)
+    rows = []
+    for i, w in enumerate(sec["worst"]):
+        q = f"{p}.worst.{i}"
+        rows.append([f"{esc(w['scenario'])} s{esc(w['seed'])} frame {esc(w['t0'])}", esc(w["plan"]),
+                     page.num(q + ".crash_step", 1, 0.1), page.num(q + ".off_road_step", 1, 0.1)]  # frames at 10 Hz
+                    + [page.num(f"{q}.miou.{n}", 3) for n in preds])
+    worst = _table(["fork", "plan", "simulator: crash s", "off road s"]
+                   + [f"mIoU: {LABELS[n]}" if n == "model" else LABELS[n] for n in preds], rows)
+    return (text + "<h3>Imagined frames against the simulated ones, per horizon</h3>" + scores
+            + "<h3>Collision forecast: a collision read from each BEV sequence against the simulator's crash</h3>"
+            + none + collision
+            + f"<h3>Per plan, at {esc(last)} s</h3>" + plans
+            + f"<h3>The worst forks: lowest model mIoU at {esc(last)} s (clips below the curves)</h3>" + worst)
+
+
 def _digits(fmt: str) -> int:
     m = re.search(r"\.(\d+)f", fmt)
     return int(m.group(1)) if m else 2

@@ -67,3 +67,16 @@ def even(img: np.ndarray) -> np.ndarray:
 def to_uint8_images(rgb: np.ndarray) -> np.ndarray:
     """Decoded camera frames (T, 3, H, W) in [0, 1] float to (T, H, W, 3) uint8."""
     return (np.clip(np.asarray(rgb), 0.0, 1.0).transpose(0, 2, 3, 1) * 255.0 + 0.5).astype(np.uint8)
+
+
+def imagined_vs_simulated_panel(im_rgb: np.ndarray, sim_rgb: np.ndarray, im_bev: np.ndarray, sim_bev: np.ndarray,
+                                marker: bool = False) -> np.ndarray:
+    """imagined camera | simulated camera | imagined BEV | simulated BEV of one frame, every tile
+    at least twice its native height; ``marker`` draws a red frame (e.g. the simulator crashed)."""
+    size = max(TILE, 2 * im_rgb.shape[0], 2 * np.asarray(im_bev).shape[0])
+    img = hstack([_tile(im_rgb, size), _tile(sim_rgb, size), _tile(bev_rgb(im_bev), size),
+                  _tile(bev_rgb(sim_bev), size)])
+    if marker:
+        img = img.copy()
+        img[:3], img[-3:], img[:, :3], img[:, -3:] = (230, 40, 40), (230, 40, 40), (230, 40, 40), (230, 40, 40)
+    return img
