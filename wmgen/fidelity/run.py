@@ -309,6 +309,8 @@ def run_fidelity(cfg: FidelityConfig) -> dict:
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+        else:
+            _SCORER = None  # an in-process run lets go of its model
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
