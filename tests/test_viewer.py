@@ -196,6 +196,8 @@ def test_cli_view_errors(tiny_checkpoint, tmp_path, capsys):
         == 2
     )
     assert "does not exist" in capsys.readouterr().err
+    assert main(["view", "--checkpoint", str(tiny_checkpoint), "--max-clients", "0"]) == 2
+    assert "--max-clients must be >= 1" in capsys.readouterr().err
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen(1)

@@ -244,3 +244,47 @@ def test_truth_toggle_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
                 browser.close()
     finally:
         app.stop()
+
+
+def test_token_url_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
+    """With a non-loopback --host (127.0.0.2 stands for one) the printed URL's token gets the page
+    and its websocket served (the token travels on as a cookie); the bare address is refused."""
+    import socket
+
+    sync_playwright = _playwright()
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    try:
+        with socket.socket() as s:
+            s.bind(("127.0.0.2", 0))
+    except OSError:
+        pytest.skip("cannot bind 127.0.0.2 here")
+    app = ViewerServer(
+        ViewConfig(
+            checkpoint=str(tiny_checkpoint),
+            data=str(tiny_dataset),
+            host="127.0.0.2",
+            port=0,
+            export_dir=str(tmp_path / "exports"),
+        )
+    )
+    url = app.start()
+    assert "?token=" in url
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"]
+            )
+            try:
+                page = browser.new_page()
+                page.set_default_timeout(TIMEOUT_MS)
+                page.goto(url + "&fixedDpr=0.5")
+                _wait_step(page, 3)
+                assert len(app.apps) == 1
+                other = browser.new_context().new_page()  # no cookie: a page without the token
+                response = other.goto(url.partition("?")[0])
+                assert response.status == 403 and "token" in other.inner_text("body")
+            finally:
+                browser.close()
+    finally:
+        app.stop()

@@ -2,6 +2,7 @@
 
 ``app`` — ``ViewerSession``: one person's episode, imagined future and timeline, no browser;
 ``server`` — ``ViewerServer``: the viser server, one ``ClientApp`` (GUI, 3D scene, worker
-thread) per browser tab; ``export`` — video and rerun exports; ``frames`` — tiles, the
+thread) per browser tab, behind a Host/Origin/token check; ``export`` — video and rerun
+exports (from the browser under a name the server picks); ``frames`` — tiles, the
 kinematic ego path. Nothing heavy is imported here.
 """

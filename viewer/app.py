@@ -200,6 +200,12 @@ class ViewerSession:
         ]
         st.cursor = w - 1
 
+    def close(self) -> None:
+        """Let go of the episode, its timeline, frames and simulator fork (the client left)."""
+        if self.state.truth is not None:
+            self.state.truth.close()
+        self.state = SessionState(decoder=self.state.decoder)
+
     def _need_episode(self) -> SessionState:
         if self.state.episode is None:
             raise WmgenError("no episode yet: start a recorded or fresh episode first")

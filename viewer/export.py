@@ -12,12 +12,20 @@ Recording (``export_rrd``), on the ``step`` timeline (one tick per timeline step
 the static ``world/ego_path`` (x, y, 0 in the world frame, metres) and ``world/real_path``;
 ``info`` (a text document naming the checkpoint, episode and decoder). The file is written
 under a temporary name and renamed into place. Open it with ``rerun FILE.rrd``.
+
+From the browser (``export_timeline``) the server picks the name, never the client:
+``<scenario>-<fresh-seed<k>|recorded-drive<k>>-<UTC time><suffix>`` reduced to
+``[A-Za-z0-9_-]``, inside the export folder (checked after resolving), written under a hidden
+temporary name and published with a hard link, which fails rather than replace a file: a
+taken name gets ``-2``, ``-3``, ... before the suffix.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import re
+import uuid
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -26,14 +34,94 @@ import numpy as np
 from wmgen.errors import WmgenError
 
 VIDEO_SUFFIXES = (".webm", ".mp4")
+EXPORT_SUFFIXES = (*VIDEO_SUFFIXES, ".rrd")  # what the viewer's export buttons may ask for
+MAX_STEM = 80  # characters of a generated file name before its suffix
+MAX_NUMBERED = 1000  # numbered names tried before an export gives up
+_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+
+
+def safe_stem(text: str, limit: int = MAX_STEM) -> str:
+    """``text`` reduced to ``[A-Za-z0-9_-]`` (each other run becomes one ``-``), at most
+    ``limit`` characters, never empty and never starting with ``-`` (not read as an option)."""
+    stem = _UNSAFE.sub("-", str(text)).strip("-")[:limit].strip("-")
+    return stem or "rollout"
+
+
+def default_stem(session) -> str:
+    """What the timeline holds, as a safe stem: <scenario>-<fresh-seed<k>|recorded-drive<k>>-<UTC>."""
+    ep = session.state.episode
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    if ep.source.startswith("fresh:"):  # "fresh:<scenario>/seed<k>"
+        tag = f"fresh-seed{ep.source.rpartition('/seed')[2]}"
+    else:  # "recorded:<dir>#<drive>": the folder stays out of the name
+        tag = f"recorded-drive{ep.source.rpartition('#')[2]}"
+    return safe_stem(f"{ep.scenario}-{tag}-{stamp}")
 
 
 def default_name(session, suffix: str) -> str:
-    """A file name that says what it holds: <scenario>-<source>-<UTC time><suffix>."""
-    ep = session.state.episode
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S-%f")[:-3]
-    kind = "recorded" if ep.source.startswith("recorded") else "fresh"
-    return f"rollout-{ep.scenario}-{kind}-{stamp}{suffix}"
+    """A file name that says what it holds: ``default_stem`` + ``suffix`` (one of
+    ``EXPORT_SUFFIXES``)."""
+    return default_stem(session) + _checked_suffix(suffix)
+
+
+def _checked_suffix(suffix: str) -> str:
+    if suffix not in EXPORT_SUFFIXES:
+        raise WmgenError(f"export writes {', '.join(EXPORT_SUFFIXES)}, not {str(suffix)[:40]!r}")
+    return suffix
+
+
+def inside(folder: str | os.PathLike, path: str | os.PathLike) -> bool:
+    """Whether ``path`` resolves (symlinks followed) to somewhere inside ``folder``."""
+    return Path(path).resolve().is_relative_to(Path(folder).resolve())
+
+
+def export_timeline(
+    session, folder: str | os.PathLike, suffix: str, meta: dict | None = None
+) -> Path:
+    """The viewer's export: the timeline as ``suffix`` (``.webm``, ``.mp4`` or ``.rrd``) in
+    ``folder`` under a name chosen here (``default_stem``), never over an existing file; returns
+    the resolved path. Nothing the client sends becomes part of a path."""
+    suffix = _checked_suffix(suffix)
+    session._need_episode()
+    root = Path(folder).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    stem = default_stem(session)
+    # a hidden, unique temporary name in the same folder, so that publishing it is one link
+    tmp = root / f".{stem}.{uuid.uuid4().hex}.partial{suffix}"
+    try:
+        if suffix == ".rrd":
+            export_rrd(session, tmp, meta)
+        else:
+            export_video(session, tmp)
+        return _publish(tmp, root, stem, suffix)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _publish(tmp: Path, root: Path, stem: str, suffix: str) -> Path:
+    """Give ``tmp`` its final name in ``root``: ``stem+suffix``, else ``stem-2+suffix``, ...
+    ``os.link`` fails on a name that exists, so a file is never replaced, even by a
+    concurrent export; on a file system without hard links an ``O_EXCL`` placeholder
+    reserves the name before ``os.replace`` fills it."""
+    for k in range(1, MAX_NUMBERED + 1):
+        path = root / (f"{stem}{suffix}" if k == 1 else f"{stem}-{k}{suffix}")
+        if not inside(root, path):  # a symlink planted in the folder cannot lead out of it
+            continue
+        try:
+            os.link(tmp, path, follow_symlinks=False)
+            return path
+        except FileExistsError:
+            continue
+        except OSError:  # no hard links here (e.g. FAT, some network mounts)
+            try:
+                os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))
+            except FileExistsError:
+                continue
+            os.replace(tmp, path)
+            return path
+    raise WmgenError(
+        f"{root}: {MAX_NUMBERED} files named {stem}*{suffix} already; clear the folder"
+    )
 
 
 def export_video(session, path: str | os.PathLike, fps: float = 10.0, size: int = 160) -> Path:

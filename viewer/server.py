@@ -11,6 +11,17 @@ the session, then pushes the frames as JPEG (``gui.add_image(format="jpeg")``) a
 the scene in one ``client.atomic()`` batch. ``serve_forever()`` returns on SIGTERM or
 Ctrl-C after ``stop()``.
 
+Security (docs/viewer.md, "Security"): every HTTP request and websocket handshake passes
+``RequestGuard`` before viser sees it (Host, Origin, and the URL token for a non-loopback
+``--host``); export names are chosen by the server (``viewer.export.export_timeline``).
+
+Client lifecycle: viser's connect and disconnect callbacks are coroutines here, so they run
+in order on its event loop and cannot race. Connecting only creates a ``ClientApp`` (or,
+past ``max_clients``, shows a "viewer full" note); its worker thread builds the GUI, waits
+``SETTLE_S`` and starts the first episode only if the client is still connected. A
+disconnect stops the worker (it also notices a closed connection on its own), and
+``stop()`` stops every worker at once with short joins.
+
 The "truth (simulator)" checkbox (off by default: the simulator's step costs more than the
 model's) adds a third tile to the camera and BEV images, the simulator under the same
 applied actions (``ViewerSession.truth``), and the BEV IoU of the decoded frame against it
@@ -25,19 +36,29 @@ drive's path in green.
 
 from __future__ import annotations
 
+import contextlib
+import hmac
+import http
+import ipaddress
 import math
 import queue
+import secrets
 import signal
 import socket
 import threading
+import time
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from http.cookies import CookieError, SimpleCookie
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 from wmgen.viewer import frames as fr
 from wmgen.viewer.app import PUSH_DEG, TAPS, Command, ViewerSession
+from wmgen.viewer.export import EXPORT_SUFFIXES
 from wmgen.viewer.truth import UNAVAILABLE, readout
 
 from wmgen.errors import WmgenError
@@ -49,6 +70,10 @@ TAP_LABELS = {
     "▲ accelerate": "accelerate",
     "▼ brake": "brake",
 }
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")  # --host values served without a token
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+SETTLE_S = 0.25  # a client must stay connected this long after its GUI is sent to get an episode
+STOP_S = 2.0  # stop(): the whole shutdown's budget (SIGTERM must exit within 3 s)
 
 
 @dataclass(frozen=True)
@@ -59,7 +84,8 @@ class ViewConfig:
     data: str | None = None  # dataset for recorded episodes; None = fresh drives only
     host: str = "127.0.0.1"
     port: int = 8080  # 0 = any free port (tests)
-    export_dir: str = "wmgen-exports"
+    export_dir: str = "out/viewer-exports"  # out/ is ignored by git
+    max_clients: int = 8  # tabs served at once; more get a "viewer full" note and no episode
     warmup: int = 4  # real frames the posterior filters before imagination starts
     fresh_frames: int = 60  # real frames driven for a fresh episode (compared while they last)
     fps: float = 10.0  # imagined steps per second while playing
@@ -73,6 +99,13 @@ class ViewConfig:
             raise ValueError(f"--warmup must be >= 1, got {self.warmup}")
         if not 0 < self.fps <= 30:
             raise ValueError(f"fps must be in (0, 30], got {self.fps}")
+        if self.max_clients < 1:
+            raise ValueError(f"--max-clients must be >= 1, got {self.max_clients}")
+
+    @property
+    def needs_token(self) -> bool:
+        """Any --host but the loopback defaults: the URL must carry the printed token."""
+        return self.host not in LOOPBACK_HOSTS
 
 
 def _check_port(host: str, port: int) -> None:
@@ -89,6 +122,137 @@ def _check_port(host: str, port: int) -> None:
                 f"port {port} on {host} is in use or not available ({e.strerror}); "
                 f"pick another with --port, e.g. --port {port + 1}"
             ) from None
+
+
+def _hostname(netloc: str) -> str:
+    """The host part of ``host[:port]`` / ``[v6][:port]``, lower case, without a final dot."""
+    netloc = netloc.strip().lower()
+    if netloc.startswith("["):
+        return netloc[1 : netloc.find("]")] if "]" in netloc else netloc
+    if netloc.count(":") == 1:
+        netloc = netloc.partition(":")[0]
+    return netloc.rstrip(".")
+
+
+def _is_loopback(address: str) -> bool:
+    try:
+        return ipaddress.ip_address(address).is_loopback
+    except ValueError:
+        return False
+
+
+class RequestGuard:
+    """Checks every HTTP request and websocket handshake before viser handles it.
+
+    Refused with 403: a ``Host`` whose name is not the served address (``host`` itself, the
+    address the connection arrived on, ``localhost`` on a loopback address; for a wildcard
+    ``host`` also this machine's names) — a DNS-rebinding defence; an ``Origin`` that is present
+    but not ``http(s)://`` + that same ``Host`` — a cross-site defence (browsers always send it on
+    websockets); with a ``token``, a request carrying it neither as ``?token=`` nor as the cookie
+    set by a page loaded with it. ``wrap`` puts the check in front of viser's own
+    ``process_request`` (its static file server)."""
+
+    def __init__(self, host: str, token: str | None = None) -> None:
+        self.host, self.token = host.lower(), token
+        self.names = {_hostname(self.host)} - set(WILDCARD_HOSTS)
+        if self.host in WILDCARD_HOSTS:
+            self.names |= {socket.gethostname().lower(), socket.getfqdn().lower()}
+        self.installed = False  # set once viser's server was built with the check in front
+        self.refused = 0  # for tests
+
+    def cookie_name(self, port: int) -> str:
+        return f"wmgen-view-{port}"  # cookies are shared across ports; the name is not
+
+    def check(self, connection, request) -> str | None:
+        """Why ``request`` is refused, or None to let it through."""
+        host = request.headers.get("Host")
+        if not host:
+            return "no Host header"
+        local = str(connection.local_address[0]).lower()
+        names = (
+            self.names
+            | {local}
+            | ({"localhost", "127.0.0.1", "::1"} if _is_loopback(local) else set())
+        )
+        if _hostname(host) not in names:
+            return f"Host {host[:80]!r} is not this viewer's address"
+        origin = request.headers.get("Origin")
+        if origin is not None:
+            o = urlsplit(origin)
+            if o.scheme not in ("http", "https") or o.netloc.lower() != host.strip().lower():
+                return f"Origin {origin[:80]!r} is not this viewer's page"
+        if self.token is not None and not self._has_token(connection, request):
+            return (
+                "this viewer needs the token printed when it started: open the URL it printed, "
+                "http://HOST:PORT/?token=..."
+            )
+        return None
+
+    def _query_token(self, request) -> str | None:
+        values = parse_qs(urlsplit(request.path).query).get("token")
+        return values[0] if values else None
+
+    def _has_token(self, connection, request) -> bool:
+        candidates = [self._query_token(request)]
+        cookie = SimpleCookie()
+        for header in request.headers.get_all("Cookie"):
+            with contextlib.suppress(CookieError):
+                cookie.load(header)
+        morsel = cookie.get(self.cookie_name(connection.local_address[1]))
+        candidates.append(None if morsel is None else morsel.value)
+        return any(c is not None and hmac.compare_digest(c.encode(), self.token.encode())
+                   for c in candidates)  # fmt: skip
+
+    def wrap(self, inner):
+        """``process_request`` for websockets: this check, then viser's ``inner``."""
+
+        def process_request(connection, request):
+            reason = self.check(connection, request)
+            if reason is not None:
+                self.refused += 1
+                return connection.respond(
+                    http.HTTPStatus.FORBIDDEN, f"wmgen view: refused: {reason}\n"
+                )
+            response = inner(connection, request) if inner is not None else None
+            if response is not None:  # an HTTP answer (a websocket upgrade gives None)
+                h = response.headers
+                h["X-Frame-Options"] = "DENY"  # no framing: no clickjacking of the controls
+                h["Content-Security-Policy"] = "frame-ancestors 'none'"
+                h["Referrer-Policy"] = "no-referrer"  # the token stays out of Referer headers
+                if self.token is not None and self._query_token(request) is not None:
+                    # the page's own requests (scripts, websocket) then carry the token as a cookie
+                    h["Set-Cookie"] = (
+                        f"{self.cookie_name(connection.local_address[1])}={self.token}; "
+                        "Path=/; HttpOnly; SameSite=Strict"
+                    )
+            return response
+
+        return process_request
+
+
+_SERVE_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _guarded_serve(guard: RequestGuard):
+    """While viser builds its server, put ``guard`` in front of the ``process_request`` it passes
+    to ``websockets.asyncio.server.serve`` (viser 1.1.1 exposes no request hook of its own).
+    viser calls ``serve`` on its server thread before ``ViserServer()`` returns, so the swap
+    lasts only that long; the lock keeps two viewers starting at once from nesting it."""
+    import websockets.asyncio.server as ws_server
+
+    original = ws_server.serve
+
+    def serve(*args, process_request=None, **kwargs):
+        guard.installed = True
+        return original(*args, process_request=guard.wrap(process_request), **kwargs)
+
+    with _SERVE_LOCK:
+        ws_server.serve = serve
+        try:
+            yield
+        finally:
+            ws_server.serve = original
 
 
 class ViewerServer:
@@ -121,51 +285,115 @@ class ViewerServer:
                 f"{cfg.data}: the dataset has no finished drives (see `wmgen info {cfg.data}`)"
             )
         self.server = None
-        self.apps: dict[int, ClientApp] = {}
+        self.port: int | None = None
+        self.token = secrets.token_urlsafe(24) if cfg.needs_token else None
+        self.guard = RequestGuard(cfg.host, self.token)
+        self.apps: dict[int, ClientApp] = {}  # connected clients with a worker
+        # workers still running: a gone client's worker may be finishing its job
+        self.workers: set[ClientApp] = set()
+        self.refused_full = 0  # clients shown "viewer full" (for tests)
         self._lock = threading.Lock()
+        self._closing = False
         self._stopped = threading.Event()
 
     @property
     def url(self) -> str:
-        host = self.cfg.host if self.cfg.host not in ("0.0.0.0", "::") else "localhost"
-        return f"http://{host}:{self.server.get_port()}"
+        host = self.cfg.host if self.cfg.host not in WILDCARD_HOSTS else "localhost"
+        host = f"[{host}]" if ":" in host else host
+        query = f"/?token={self.token}" if self.token else ""
+        return f"http://{host}:{self.port}{query}"
 
     def start(self) -> str:
         import viser
 
         _check_port(self.cfg.host, self.cfg.port)
-        self.server = viser.ViserServer(
-            host=self.cfg.host, port=self.cfg.port, label="wmgen view", verbose=False
+        # a worker may still send a message or two to a tab that has just closed before it
+        # notices (``ClientApp.running``): expected here, and viser drops them
+        warnings.filterwarnings(
+            "ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning
         )
+        with _guarded_serve(self.guard):
+            self.server = viser.ViserServer(
+                host=self.cfg.host, port=self.cfg.port, label="wmgen view", verbose=False
+            )
+        if not self.guard.installed:  # fail closed: never serve without the request check
+            self.server.stop()
+            self.server = None
+            raise WmgenError(
+                f"viser {viser.__version__}: the viewer could not put its request check in front "
+                "of viser's server; install the viser version of pyproject.toml (1.1.1)"
+            )
         if self.cfg.port and self.server.get_port() != self.cfg.port:  # lost a race for the port
             self.server.stop()
             raise WmgenError(f"port {self.cfg.port} is in use; pick another with --port")
+        self.port = self.server.get_port()
         self.server.initial_camera.position = (-22.0, 0.0, 26.0)
         self.server.initial_camera.look_at = (8.0, 0.0, 0.0)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         return self.url
 
-    def _connect(self, client) -> None:
-        app = ClientApp(self, client)
-        with self._lock:
-            self.apps[client.client_id] = app
-        app.start()
+    def connection_open(self, client) -> bool:
+        """Whether ``client``'s websocket is still open. viser 1.1.1 drops a client's state from
+        ``_client_state_from_id`` as its socket closes, before any disconnect callback; a camera
+        message read just before the close can still announce such a client afterwards."""
+        server = self.server
+        if server is None:
+            return False
+        states = getattr(server._websock_server, "_client_state_from_id", None)
+        return True if states is None else client.client_id in states
 
-    def _disconnect(self, client) -> None:
+    # viser runs coroutine callbacks on its event loop, one after another: connect and
+    # disconnect of one client cannot interleave. Neither blocks: no model work, no joins.
+
+    async def _connect(self, client) -> None:
+        with self._lock:
+            if self._closing or not self.connection_open(client):
+                return
+            full = len(self.workers) >= self.cfg.max_clients
+            if not full:
+                app = ClientApp(self, client)
+                self.apps[client.client_id] = app
+                self.workers.add(app)
+            else:
+                self.refused_full += 1
+        if full:
+            client.gui.add_markdown(
+                f"**This viewer is full**: it serves {self.cfg.max_clients} tabs at once "
+                "(`wmgen view --max-clients`). Close another viewer tab, then reload this page."
+            )
+        else:
+            app.start()
+
+    async def _disconnect(self, client) -> None:
         with self._lock:
             app = self.apps.pop(client.client_id, None)
         if app is not None:
             app.stop()
 
-    def stop(self) -> None:
+    def _worker_done(self, app: ClientApp) -> None:
+        """Called by a worker thread as it ends: its slot is free again."""
         with self._lock:
-            apps, self.apps = list(self.apps.values()), {}
+            self.workers.discard(app)
+            if self.apps.get(app.client.client_id) is app:
+                del self.apps[app.client.client_id]
+
+    def stop(self, timeout: float = STOP_S) -> None:
+        """Stop every worker at once, then viser; returns within about ``timeout`` seconds
+        whatever the workers are doing (they are daemon threads and end after their job)."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            self._closing = True
+            apps, self.apps = list(self.workers), {}
         for app in apps:
             app.stop()
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+        server, self.server = self.server, None
+        if server is not None:  # viser's stop() may wait on slow sockets: bounded here
+            stopper = threading.Thread(target=server.stop, name="wmgen-view-stop", daemon=True)
+            stopper.start()
+            stopper.join(max(0.1, deadline - time.monotonic() - 0.2))
+        for app in apps:
+            app.join(max(0.0, deadline - time.monotonic()))
         self._stopped.set()
 
     def serve_forever(self, on_ready: Callable[[], None] | None = None) -> None:
@@ -184,13 +412,16 @@ class ViewerServer:
             while not self._stopped.wait(0.5):
                 pass
         finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            self.stop()
+            try:
+                self.stop()  # the handlers stay: a second signal during stop() changes nothing
+            finally:
+                for s, h in old.items():
+                    signal.signal(s, h)
 
 
 class ClientApp:
-    """One browser tab: its session, GUI handles, 3D scene and worker thread."""
+    """One browser tab: its session, GUI handles, 3D scene and worker thread. Created on
+    viser's event loop, so it does nothing there: the worker builds the GUI (``_run``)."""
 
     def __init__(self, owner: ViewerServer, client) -> None:
         self.owner, self.client, self.cfg = owner, client, owner.cfg
@@ -202,11 +433,11 @@ class ClientApp:
         self.playing = False
         self.last_export = ""
         self.frames_sent = 0  # for tests and the benchmark
+        self._quit = threading.Event()
         self._thread = threading.Thread(
             target=self._run, name=f"wmgen-view-{client.client_id}", daemon=True
         )
         self._alive = True
-        self._build_gui()
 
     # ------------------------------------------------------------------ GUI
 
@@ -265,7 +496,7 @@ class ClientApp:
             self.gui_seed = gui.add_number("seed", 0, min=0, step=1)
             self.gui_start = gui.add_button("start episode")
         with gui.add_folder("Export", expand_by_default=False):
-            self.gui_export = gui.add_button_group("export rollout", [".webm", ".mp4", ".rrd"])
+            self.gui_export = gui.add_button_group("export rollout", list(EXPORT_SUFFIXES))
             self.gui_export_md = gui.add_markdown(
                 f"files go to `{Path(self.cfg.export_dir).resolve()}`"
             )
@@ -288,7 +519,13 @@ class ClientApp:
         self.gui_restore.on_click(lambda _: put(("restore", None)))
         self.gui_reset.on_click(lambda _: put(("reset", None)))
         self.gui_start.on_click(lambda _: put(("start", None)))
-        self.gui_export.on_click(lambda e: put(("export", e.target.value)))
+
+        def export(e) -> None:  # the value comes from the client: only a known suffix passes
+            value = e.target.value
+            if value in EXPORT_SUFFIXES:
+                put(("export", value))
+
+        self.gui_export.on_click(export)
         self.gui_decoder.on_update(lambda _: put(("decoder", None)))
         self.gui_dsteps.on_update(lambda _: put(("decoder", None)))
         self.gui_truth.on_update(lambda _: put(("truth", None)))
@@ -302,18 +539,44 @@ class ClientApp:
     # ------------------------------------------------------------------ worker
 
     def start(self) -> None:
-        self.jobs.put(("start", None))
         self._thread.start()
 
     def stop(self) -> None:
+        """Ask the worker to end (it finishes the job in hand first); never blocks."""
         self._alive = False
+        self._quit.set()
         self.jobs.put(("quit", None))
+
+    def join(self, timeout: float) -> None:
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
-            self._thread.join(timeout=5)
+            self._thread.join(timeout)
+
+    @property
+    def running(self) -> bool:
+        return self._alive and self.owner.connection_open(self.client)
 
     def _run(self) -> None:
+        try:
+            self._build_gui()
+            if not self.running:  # gone while the GUI was sent
+                return
+            self.jobs.put(("start", None))  # first in the queue, ahead of any early click
+            # the first episode only for a client that stays: a tab opened and closed at once
+            # (or a burst of bare connections) costs a GUI, never a drive
+            self.client.flush()
+            if not self._quit.wait(SETTLE_S) and self.running:
+                self._loop()
+        except Exception:  # noqa: BLE001 - a closed connection mid-build is not worth a traceback
+            if self.running:
+                traceback.print_exc()
+        finally:
+            self._alive = False
+            self.session.close()
+            self.owner._worker_done(self)
+
+    def _loop(self) -> None:
         period = 1.0 / self.cfg.fps
-        while self._alive:
+        while self.running:
             busy = self.playing or bool(self.session.state.pending)
             try:
                 job = self.jobs.get(timeout=period if busy else 0.5)
@@ -325,7 +588,7 @@ class ClientApp:
                 return
             try:
                 self._do(*job)
-                if not self._alive:  # the tab closed while the model ran
+                if not self.running:  # the tab closed while the model ran
                     return
                 self._render()
             except (WmgenError, ValueError, FileNotFoundError) as e:
@@ -333,7 +596,7 @@ class ClientApp:
                 self.gui_play.label = "▶ play"
                 self.gui_status.content = f"**error:** {e}"
             except Exception as e:  # noqa: BLE001 - keep the tab alive; traceback to the log
-                if not self._alive:
+                if not self.running:
                     return
                 traceback.print_exc()
                 self.playing = False
@@ -386,14 +649,14 @@ class ClientApp:
         elif kind == "decoder":
             name = self.gui_decoder.value
             temporal = not getattr(self.owner.decoders[name], "joint", True)
-            s.set_decoder(name, int(self.gui_dsteps.value) if temporal else None)
-        elif kind == "export":
-            from wmgen.viewer.export import default_name
+            steps = min(max(int(self.gui_dsteps.value), 1), 50)  # the slider's range: a raw
+            s.set_decoder(name, steps if temporal else None)  # client may send any number
+        elif kind == "export":  # arg: one of EXPORT_SUFFIXES, checked in _wire
+            from wmgen.viewer.export import export_timeline
 
-            out = Path(self.cfg.export_dir) / default_name(s, arg)
             meta = {"checkpoint": str(self.owner.meta.get("path"))}
-            path = s.export_rrd(out, meta) if arg == ".rrd" else s.export_video(out)
-            self.last_export = str(Path(path).resolve())
+            path = export_timeline(s, self.cfg.export_dir, arg, meta)
+            self.last_export = str(path)
             self.gui_export_md.content = f"wrote `{self.last_export}`"
 
     def _render(self) -> None:
