@@ -32,7 +32,7 @@ $(STAMP): pyproject.toml
 # DEMO_FLAGS=--tiny trains its own tiny models first (what CI runs, ~1 minute).
 DEMO_FLAGS ?=
 demo: install
-	$(BIN)/wmgen demo --out $(DEMO_OUT) $(DEMO_FLAGS)
+	$(BIN)/wmgen demo --out $(DEMO_OUT) --overwrite $(DEMO_FLAGS)
 
 # pytest exits 5 when it collects no tests; that is not a failure of the suite.
 test: install

@@ -364,7 +364,7 @@ def test_decode_with_a_posthoc_diffusion_decoder(tiny_dataset, tiny_checkpoint, 
     assert summary["decoder"] == "diffusion" and 0 < rec["metrics"]["psnr_db"] < 100
     # the same seed gives the same sampled frames
     first = read_video(rec["files"]["webm"])
-    rc, _, err = _run(capsys, *base, "--decoder-checkpoint", dec, "--steps-diffusion", "2")
+    rc, _, err = _run(capsys, *base, "--decoder-checkpoint", dec, "--steps-diffusion", "2", "--overwrite")
     assert rc == 0, err
     assert np.abs(read_video(rec["files"]["webm"]).astype(int) - first.astype(int)).max() <= 2
 

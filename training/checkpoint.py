@@ -44,6 +44,16 @@ class CheckpointError(WmgenError, ValueError):
     """A checkpoint folder is missing, incomplete or from an incompatible version."""
 
 
+class CorruptCheckpointError(CheckpointError):
+    """A checkpoint's files are damaged (bad data, not bad arguments): the CLI exits 1."""
+
+    exit_code = 1
+
+
+CHECKSUMS = "checksums.json"
+"""{file name: sha256} of every file of a step folder, written last (older folders have none)."""
+
+
 write_json_atomic = atomic_write_json
 
 
@@ -124,6 +134,7 @@ def write_step_folder(run_dir: str | os.PathLike, step: int, write: Callable[[Pa
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     write(tmp)
+    write_json_atomic(tmp / CHECKSUMS, {p.name: file_sha256(p) for p in sorted(tmp.iterdir()) if p.is_file()})
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
@@ -165,19 +176,92 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
     return path
 
 
+def verify_step_folder(folder: str | os.PathLike, required: tuple[str, ...] = ()) -> list[str]:
+    """Problems of a checkpoint folder's files, one line each: ``required`` files missing, a
+    checksum that differs from checksums.json, a safetensors file or JSON file that does not parse."""
+    from safetensors import SafetensorError, safe_open
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        return [f"{folder}: missing"]
+    problems = [f"{folder / name}: missing" for name in required if not (folder / name).is_file()]
+    sums_path = folder / CHECKSUMS
+    if sums_path.is_file():
+        try:
+            sums = json.loads(sums_path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            return problems + [f"{sums_path}: not valid JSON ({e})"]
+        for name, sha in sums.items():
+            p = folder / name
+            if p.is_file() and file_sha256(p) != sha:
+                problems.append(f"{p}: damaged (its sha256 differs from {CHECKSUMS})")
+            elif not p.is_file():
+                problems.append(f"{p}: missing (listed in {CHECKSUMS})")
+    for p in sorted(folder.glob("*.safetensors")):
+        try:
+            with safe_open(str(p), "pt") as f:
+                f.keys()
+        except (SafetensorError, OSError) as e:  # truncated or not safetensors at all
+            problems.append(f"{p}: unreadable ({e})")
+    for p in sorted(folder.glob("*.json")):
+        try:
+            json.loads(p.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            problems.append(f"{p}: not valid JSON ({e})")
+    return list(dict.fromkeys(problems))
+
+
+def resume_checkpoint(run: str | os.PathLike, required: tuple[str, ...] = (), warn: bool = True) -> Path | None:
+    """The step folder a ``--resume`` continues from: the one latest.json names or, when that one
+    is damaged or missing, the newest kept step folder that is sound (a warning on stderr names
+    what was skipped). None when the run has no checkpoint yet; CorruptCheckpointError when none
+    of its step folders is sound."""
+    run = Path(run)
+    notes: list[str] = []
+    try:
+        latest = latest_step(run, CorruptCheckpointError, "")
+    except CorruptCheckpointError as e:
+        latest, notes = None, [str(e).rstrip("; ")]
+    steps = sorted((p for p in run.glob("step_*") if p.is_dir()), reverse=True)
+    candidates = list(dict.fromkeys(([latest] if latest is not None else []) + steps))
+    for folder in candidates:
+        problems = verify_step_folder(folder, required)
+        if not problems:
+            if notes and warn:
+                print(f"warning: resuming from {folder.name}, the newest sound checkpoint; skipped: "
+                      + "; ".join(notes), file=sys.stderr)
+            return folder
+        notes.append(problems[0])
+    if notes and candidates:
+        raise CorruptCheckpointError(f"{run}: no sound checkpoint to resume from ({'; '.join(notes)}); "
+                                     "train into a new --out")
+    return None
+
+
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[WorldModel, dict]:
     """Rebuild a model from a checkpoint's config alone and load its weights.
 
     Returns (model in eval mode, {"config", "sensors" (SensorConfig dict), "provenance", "path"}).
     """
     ckpt = resolve_checkpoint(path)
-    meta = json.loads((ckpt / "config.json").read_text())
-    if meta.get("format") != CHECKPOINT_FORMAT:
+    try:
+        meta = json.loads((ckpt / "config.json").read_text())
+    except (ValueError, UnicodeDecodeError):
+        meta = None
+    if isinstance(meta, dict) and meta.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(
             f"{ckpt / 'config.json'}: checkpoint format {meta.get('format')!r}, this wmgen reads "
             f"{CHECKPOINT_FORMAT}; retrain or use the wmgen version that wrote it"
         )
-    cfg = WorldModelConfig.from_dict(meta["model"])
+    problems = verify_step_folder(ckpt) + ([] if isinstance(meta, dict) else [f"{ckpt / 'config.json'}: not a JSON object"])
+    if problems:
+        older = sorted(p for p in ckpt.parent.glob("step_*") if p.is_dir() and p != ckpt and not verify_step_folder(p))
+        hint = f"use the previous kept step: --checkpoint {older[-1]}" if older else "retrain or restore the file"
+        raise CorruptCheckpointError(f"{problems[0]}; {hint}")
+    try:
+        cfg = WorldModelConfig.from_dict(meta.get("model"))
+    except ValueError as e:
+        raise CorruptCheckpointError(f"{ckpt / 'config.json'}: {e}") from None
     # the weights below already hold any DINOv2 featurizer: don't read the original file again
     cfg = replace(cfg, encoder=replace(cfg.encoder, featurizer_weights=None))
     model = WorldModel(cfg)

@@ -49,6 +49,14 @@ class TrainConfig:
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {v}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"train.seed must be in [0, 2**32), got {self.seed}")
+        if self.lr is not None and not (self.lr > 0 and self.lr < float("inf")):
+            raise ValueError(f"train.lr must be a finite number > 0, got {self.lr}")
+        if self.loader_workers < 0:
+            raise ValueError(f"train.loader_workers must be >= 0, got {self.loader_workers}")
+        if not isinstance(self.model_overrides, dict):
+            raise ValueError(f"train.model_overrides must be a dict of field overrides, got {self.model_overrides!r}")
 
     def resolved(self) -> "TrainConfig":
         """Fill the preset's defaults into fields left as None."""
@@ -59,5 +67,5 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    # fields that may differ between an interrupted run and its resumption
-    RESUME_FREE = ("resume", "progress", "loader_workers", "rerun", "device")
+    # fields that may differ between an interrupted run and its resumption (out: a run may be moved)
+    RESUME_FREE = ("out", "resume", "progress", "loader_workers", "rerun", "device")

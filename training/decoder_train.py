@@ -65,6 +65,10 @@ class TrainDecoderConfig:
                 )
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"train-decoder: --ema-decay must be in [0, 1), got {self.ema_decay}")
+        if not 0 < self.lr < float("inf"):
+            raise ValueError(f"train-decoder: --lr must be a finite number > 0, got {self.lr}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"train-decoder: --seed must be in [0, 2**32), got {self.seed}")
 
 
 def world_model_fingerprint(checkpoint: str | os.PathLike) -> dict:
@@ -165,7 +169,10 @@ def _build(cfg: TrainDecoderConfig, model):
         overrides["vae"] = vae_config(vae)
     elif cfg.vae is not None:
         raise ValueError(f"--vae is only for --decoder diffusion, not {cfg.decoder!r}")
-    decoder = build_decoder(cfg.decoder, _spec(model), overrides)
+    try:
+        decoder = build_decoder(cfg.decoder, _spec(model), overrides)
+    except (TypeError, ZeroDivisionError) as e:  # a --set value of the wrong type reached the decoder's config
+        raise ValueError(f"--decoder {cfg.decoder} with --set {cfg.decoder_config}: {e}") from None
     if vae is not None:
         decoder.vae.load_state_dict(vae.state_dict())
     return decoder
@@ -195,23 +202,26 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict:
 
     from wmgen.data.dataset import EpisodeWindowDataset
 
+    run = pr.check_run(cfg.out, cfg.resume)  # before the model or the data are read
     model, meta = load_model(cfg.checkpoint)
     model.requires_grad_(False)
     fingerprint = world_model_fingerprint(cfg.checkpoint)
-    dataset = EpisodeWindowDataset(cfg.data, window=cfg.window, stride=cfg.stride)
+    dataset = EpisodeWindowDataset(cfg.data, window=cfg.window, stride=cfg.stride, verify=True)
     if meta.get("sensors") is not None and dict(dataset.sensor_config) != meta["sensors"]:
         raise ValueError(
             f"{cfg.data}: its sensor config differs from the one world model {meta['path']} was trained on; "
             "train the decoder on data collected with the model's sensors"
         )
     if len(dataset) == 0:
+        longest = max((int(d["frames"]) for d in dataset.drives), default=0)
         raise ValueError(
-            f"{cfg.data}: no windows of {cfg.window} frames (drives too short or all crashed)"
+            f"{cfg.data}: no windows of {cfg.window} frames (drives too short or all crashed; the longest "
+            f"usable drive has {longest} frames)"
         )
-    run = Path(cfg.out)
-    ckpt = pr.prepare_run(run, cfg, cfg.resume)
     torch.manual_seed(cfg.seed)
     decoder = _build(cfg, model).train()
+    ckpt = pr.prepare_run(run, cfg, cfg.resume, required=("decoder.safetensors", "decoder.json",
+                                                           "training_state.safetensors", "training_state.json"))
     if ckpt is None:
         init_decoder_from_dataset(decoder, dataset)  # e.g. stylegan's data_prior; no-op otherwise
     params = dict(decoder.named_parameters())

@@ -17,9 +17,10 @@ import numpy as np
 import torch
 
 from wmgen.training.checkpoint import (
-    load_training_state, provenance, resolve_checkpoint, save_checkpoint, write_json_atomic,
+    load_training_state, provenance, resume_checkpoint, save_checkpoint, write_json_atomic,
 )
 from wmgen.errors import WmgenError
+from wmgen.fileio import atomic_write_text
 from wmgen.training.config import TrainConfig
 from wmgen.training.distributed import DistributedContext
 
@@ -85,18 +86,43 @@ def _check_resume(run: Path, cfg: TrainConfig) -> None:
 
 
 def build_model_config(cfg: TrainConfig, sensors):
-    from wmgen.model.presets import model_preset
+    from wmgen.model.presets import MODEL_PRESETS, model_preset
+    from wmgen.model.world_model import check_override_types
     from wmgen.sim.config import SensorConfig
 
     if isinstance(sensors, dict):
         sensors = SensorConfig.from_dict(sensors)
-    return model_preset(cfg.preset, sensors, mode=cfg.mode, **cfg.model_overrides)
+    overrides = check_override_types(MODEL_PRESETS[cfg.preset], cfg.model_overrides)
+    try:
+        return model_preset(cfg.preset, sensors, mode=cfg.mode, **overrides)
+    except (TypeError, ZeroDivisionError) as e:  # a value a nested config's own checks cannot compare
+        raise ValueError(f"model overrides {cfg.model_overrides}: {e}") from None
+
+
+MODEL_FILES = ("config.json", "model.safetensors", "training_state.safetensors", "training_state.json")
+"""What a world-model step folder must hold to be resumed from."""
+
+
+def open_training_data(data: str, window: int, stride: int, verify: bool = True):
+    """The dataset of a training run, checked before any work: shards against the manifest's
+    checksums, no foreign files, and at least one window of ``window`` frames."""
+    from wmgen.data.dataset import EpisodeWindowDataset
+
+    dataset = EpisodeWindowDataset(data, window=window, stride=stride, verify=verify)
+    if len(dataset) == 0:
+        longest = max((int(d["frames"]) for d in dataset.drives), default=0)
+        raise WmgenError(
+            f"{data}: no window of {window} frames: "
+            + (f"the longest usable drive has {longest} frames; give --window {longest} or less"
+               if longest else "no usable drive (every drive crashed, or the dataset is empty)")
+        )
+    return dataset
 
 
 def train(cfg: TrainConfig) -> dict:
     """Train (or resume) a run; returns a summary with the final losses and timings."""
-    from wmgen.data.dataset import EpisodeWindowDataset
     from wmgen.decoders.base import init_decoder_from_dataset
+    from wmgen.fileio import check_output_dir
     from wmgen.model.world_model import WorldModel
 
     cfg = cfg.resolved()
@@ -104,33 +130,28 @@ def train(cfg: TrainConfig) -> dict:
     device = dist.device if dist.enabled else _device(cfg.device)
     run = Path(cfg.out)
 
-    start_step = 0
-    ckpt = None
-    if dist.is_main:  # rank 0 alone decides about the run directory, the others follow
-        if run.exists() and any(run.iterdir()):
-            if not cfg.resume:
-                raise FileExistsError(
-                    f"{run} exists and is not empty; pass --resume to continue it or pick a new --out"
-                )
-            if (run / "latest.json").is_file():
-                _check_resume(run, cfg)
-        elif cfg.resume and not run.exists():
-            raise FileNotFoundError(f"{run}: nothing to resume (the directory does not exist)")
+    # everything is checked before the run folder is created or touched: a refusal leaves no trace
+    if dist.is_main:
+        check_output_dir(run, resume=cfg.resume, kind="run")
         if cfg.resume and (run / "latest.json").is_file():
-            ckpt = resolve_checkpoint(run)
+            _check_resume(run, cfg)
+    dataset = open_training_data(cfg.data, cfg.window, cfg.stride, verify=dist.is_main)
+    sensors = dict(dataset.sensor_config)
+    model_cfg = build_model_config(cfg, sensors)
+    start_step = 0
+    ckpt = resume_checkpoint(run, MODEL_FILES, warn=dist.is_main) if cfg.resume and run.is_dir() else None
+
+    torch.manual_seed(cfg.seed + dist.rank)
+    try:
+        model = WorldModel(model_cfg).to(device)
+    except RuntimeError as e:  # sizes that pass the config's checks but not torch's
+        raise WmgenError(f"the model cannot be built with overrides {cfg.model_overrides}: {e}") from None
+    if ckpt is None:  # e.g. stylegan's data_prior: start from the data's mean frame; no-op otherwise
+        init_decoder_from_dataset(model.decoder, dataset)
+    if dist.is_main:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "train_config.json", cfg.to_dict())
     dist.barrier()
-    if not dist.is_main and cfg.resume and (run / "latest.json").is_file():
-        ckpt = resolve_checkpoint(run)
-
-    torch.manual_seed(cfg.seed + dist.rank)
-    dataset = EpisodeWindowDataset(cfg.data, window=cfg.window, stride=cfg.stride)
-    sensors = dict(dataset.sensor_config)
-    model_cfg = build_model_config(cfg, sensors)
-    model = WorldModel(model_cfg).to(device)
-    if ckpt is None:  # e.g. stylegan's data_prior: start from the data's mean frame; no-op otherwise
-        init_decoder_from_dataset(model.decoder, dataset)
     decay, no_decay = [], []
     for n, p in model.named_parameters():
         if p.requires_grad:
@@ -158,7 +179,7 @@ def train(cfg: TrainConfig) -> dict:
     if dist.is_main and metrics_path.exists():
         # drop lines logged after the checkpoint we resume from: they will be logged again
         kept = [ln for ln in metrics_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= start_step]
-        metrics_path.write_text("".join(ln + "\n" for ln in kept))
+        atomic_write_text(metrics_path, "".join(ln + "\n" for ln in kept))  # a kill keeps the old lines
     prov = provenance(cfg.data)
 
     bar = None

@@ -23,14 +23,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from wmgen.training.checkpoint import write_step_folder, write_training_state
+from wmgen.training.checkpoint import resume_checkpoint, write_step_folder, write_training_state
 
 from wmgen.errors import WmgenError
-from wmgen.fileio import atomic_write_json, latest_step
+from wmgen.fileio import atomic_write_json, atomic_write_text, check_output_dir
 
 
 class RunError(WmgenError, ValueError):
     """A run folder cannot be created or resumed as asked."""
+
+
+def check_run(out: str | os.PathLike, resume: bool) -> Path:
+    """The output policy of a run folder (``wmgen.fileio.check_output_dir``), before any work."""
+    return check_output_dir(out, resume=resume, kind="run")
 
 
 def prepare_run(
@@ -38,19 +43,17 @@ def prepare_run(
     config,
     resume: bool,
     resume_free: tuple[str, ...] = ("out", "steps", "resume", "progress"),
+    required: tuple[str, ...] = ("training_state.safetensors", "training_state.json"),
 ) -> Path | None:
-    """Create/validate RUN; returns the checkpoint folder to resume from (or None)."""
-    run = Path(out)
+    """Create/validate RUN; returns the checkpoint folder to resume from (or None): the newest
+    sound one (``resume_checkpoint``), so a damaged latest step falls back to the one before."""
+    run = check_run(out, resume)
     now = {k: v for k, v in asdict(config).items()}
     now = json.loads(json.dumps(now, default=str))
     ckpt = None
-    if run.exists() and any(run.iterdir()):
-        if not resume:
-            raise FileExistsError(
-                f"{run} exists and is not empty; pass --resume to continue it or pick a new --out"
-            )
+    if resume and run.is_dir():
         saved_path = run / "train_config.json"
-        if saved_path.is_file():
+        if saved_path.is_file() and (run / "latest.json").is_file():
             saved = json.loads(saved_path.read_text())
             diff = [k for k in now if k not in resume_free and saved.get(k) != now[k]]
             if diff:
@@ -59,11 +62,7 @@ def prepare_run(
                     f"({', '.join(f'{k}: {saved.get(k)!r} -> {now[k]!r}' for k in diff)}); "
                     "resume with the original arguments or train into a new --out"
                 )
-        ckpt = latest_step(run, RunError, "delete the run or fix the file")
-        if ckpt is not None and not ckpt.is_dir():
-            raise RunError(f"{run / 'latest.json'} points to {ckpt.name}, which is missing")
-    elif resume and not run.exists():
-        raise FileNotFoundError(f"{run}: nothing to resume (the directory does not exist)")
+        ckpt = resume_checkpoint(run, required)
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run / "train_config.json", now)
     return ckpt
@@ -78,7 +77,7 @@ def truncate_metrics(run: Path, start_step: int) -> None:
             for ln in path.read_text().splitlines()
             if ln and json.loads(ln)["step"] <= start_step
         ]
-        path.write_text("".join(ln + "\n" for ln in kept))
+        atomic_write_text(path, "".join(ln + "\n" for ln in kept))  # a kill keeps the old lines
 
 
 def append_metrics(run: Path, record: dict) -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from wmgen.training import posthoc_run as pr
@@ -47,8 +46,10 @@ class TrainVAEConfig:
                 raise ValueError(
                     f"train-vae: --{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
                 )
-        if self.lr <= 0:
-            raise ValueError(f"train-vae: --lr must be > 0, got {self.lr}")
+        if not 0 < self.lr < float("inf"):
+            raise ValueError(f"train-vae: --lr must be a finite number > 0, got {self.lr}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"train-vae: --seed must be in [0, 2**32), got {self.seed}")
 
 
 def _frames(dataset, indices: list[int]) -> torch.Tensor:
@@ -82,13 +83,14 @@ def train_vae(cfg: TrainVAEConfig) -> dict:
 
     from wmgen.data.dataset import EpisodeWindowDataset
 
-    run = Path(cfg.out)
-    dataset = EpisodeWindowDataset(cfg.data, window=1, stride=1)  # one item = one frame
+    run = pr.check_run(cfg.out, cfg.resume)
+    dataset = EpisodeWindowDataset(cfg.data, window=1, stride=1, verify=True)  # one item = one frame
     if len(dataset) == 0:
         raise ValueError(
             f"{cfg.data}: no frames to train on (every drive crashed or the dataset is empty)"
         )
-    ckpt = pr.prepare_run(run, cfg, cfg.resume)
+    ckpt = pr.prepare_run(run, cfg, cfg.resume,
+                          required=(VAE_WEIGHTS, "training_state.safetensors", "training_state.json"))
     torch.manual_seed(cfg.seed)
     vae = build_vae(cfg.vae or default_vae_config()).train()
     optimizer = torch.optim.AdamW(vae.parameters(), lr=cfg.lr, weight_decay=0.0)

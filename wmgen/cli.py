@@ -62,7 +62,10 @@ def _action_noise(value: str) -> tuple[float, float]:
 
 def cmd_collect(args: argparse.Namespace) -> int:
     from wmgen.data.collect import CollectConfig, collect
+    from wmgen.fileio import check_output
 
+    if args.rerun:
+        check_output(args.rerun, args.overwrite)
     cfg = CollectConfig(
         out=args.out,
         preset=args.preset,
@@ -92,8 +95,15 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from wmgen.data.info import dataset_info, format_info, validate_dataset
+    from wmgen.data.info import dataset_info, format_info, repair_manifest, validate_dataset
 
+    if args.rerun:
+        from wmgen.fileio import check_output
+
+        check_output(args.rerun, args.overwrite)
+    if args.repair_manifest:
+        for line in repair_manifest(args.dir):
+            print(line)
     problems = validate_dataset(args.dir)
     info = dataset_info(args.dir) if not problems else {"dir": str(args.dir)}
     info["problems"] = problems
@@ -147,7 +157,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from wmgen.eval.runner import EvalConfig, run_eval
+    from wmgen.eval.runner import EvalConfig, check_outputs, run_eval
     from wmgen.eval.table import comparison_table
 
     if args.checkpoint is None and not args.expert:
@@ -160,6 +170,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         appearance=args.appearance, disturb=args.disturb, workers=args.workers, progress=not args.quiet,
         video_dir=args.video, rerun=args.rerun, record_drives=args.record_drives,
     )
+    check_outputs(cfg, args.overwrite)  # before any drive: a refused output costs nothing
     result = run_eval(cfg)
     print(comparison_table([result]))
     print(f"wrote {args.out} ({len(result['drives'])} drives in {result['wall_s']:.0f} s)")
@@ -241,15 +252,18 @@ def cmd_view(args: argparse.Namespace) -> int:
     cfg = ViewConfig(
         checkpoint=args.checkpoint, decoder=args.decoder,
         decoder_checkpoint=args.decoder_checkpoint, data=args.data, host=args.host, port=args.port,
-        export_dir=args.export_dir, warmup=args.warmup,
+        export_dir=args.export_dir, warmup=args.warmup, max_clients=args.max_clients,
     )
     app = ViewerServer(cfg)  # loads and checks everything before a socket opens
-    if cfg.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"warning: --host {cfg.host}: the viewer is reachable from the network "
-              "(no authentication)", file=sys.stderr)
+    if cfg.needs_token:
+        print(f"warning: --host {cfg.host}: the viewer may be reachable from the network; it serves "
+              "only requests that carry the token of the URL below", file=sys.stderr)
     url = app.start()
     app.serve_forever(on_ready=lambda: print(f"wmgen view: open {url} (Ctrl-C or SIGTERM stops it)", flush=True))
     print("wmgen view: stopped", flush=True)
+    if app.workers:  # a worker still inside torch or the simulator: finalizing Python under it
+        sys.stderr.flush()  # can abort (SIGABRT): end the process here, its output flushed
+        os._exit(0)
     return 0
 
 
@@ -264,7 +278,8 @@ def cmd_decode(args: argparse.Namespace) -> int:
         episodes=parse_episode_ids(args.episodes) if args.episodes else (), scenario=args.scenario,
         seed=args.seed, appearance=args.appearance, disturb=args.disturb, start=args.start,
         warmup=args.warmup, frames=args.frames, imagine=tuple(args.imagine or ()), horizon=args.horizon,
-        steps_diffusion=args.steps_diffusion, fps=args.fps, progress=not (args.quiet or args.json),
+        steps_diffusion=args.steps_diffusion, fps=args.fps, overwrite=args.overwrite,
+        progress=not (args.quiet or args.json),
     )
     summary = run_decode(cfg)
     if args.json:
@@ -324,7 +339,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from wmgen.demo import DemoConfig, run_demo
 
     run_demo(DemoConfig(out=args.out, tiny=args.tiny, serve=not args.no_serve, port=args.port,
-                        progress=not args.quiet, checkpoints=args.checkpoints, workers=args.workers))
+                        progress=not args.quiet, checkpoints=args.checkpoints, workers=args.workers,
+                        overwrite=args.overwrite))
     return 0
 
 
@@ -399,6 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="collect only these shards of the plan (cluster fan-out); finish with --resume")
     p.add_argument("--resume", action="store_true", help="finish an interrupted collection in --out")
     p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="also write a rerun recording of the drives")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --rerun file (the dataset itself is never replaced: see --resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
     p = add("info", cmd_info, "Summarise and validate a dataset directory (exit 1 when invalid).")
@@ -406,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a rerun recording of the drives")
     p.add_argument("--rerun-drives", type=int, default=8, help="drives to put in the recording (default: 8)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --rerun file")
+    p.add_argument("--repair-manifest", action="store_true",
+                   help="rebuild a lost or unreadable manifest.json from the shards' own metadata, then validate")
 
     p = add("train", cmd_train, "Train the world model (--mode wm) or the behaviour-cloning ablation (--mode bc).")
     p.add_argument("--data", required=True, help="dataset directory written by `wmgen collect`")
@@ -439,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--disturb", default="", metavar="SPEC", help="steering pushes, e.g. '30@100:3,-30@200:3'")
     p.add_argument("--workers", type=int, default=2, help="parallel drive processes (0 = in this process)")
     p.add_argument("--out", required=True, help="results.json to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results file, videos and .rrd")
     p.add_argument("--video", default=None, metavar="DIR",
                    help="also write an mp4 of each recorded drive here: camera | BEV, wanted and applied action")
     p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="also write a rerun recording of the recorded drives")
@@ -470,13 +492,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a decoder folder from `wmgen train-decoder` (e.g. diffusion) for --decoder")
     p.add_argument("--data", default=None,
                    help="dataset directory for recorded episodes (default: fresh drives only)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1; 0.0.0.0 = reachable from the network)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--export-dir", default="wmgen-exports",
-                   help="where exported videos and .rrd files go (default ./wmgen-exports)")
-    p.add_argument("--warmup", type=int, default=4,
-                   help="real frames the posterior sees before imagining (default 4)")
+    from wmgen.viewer.server import ViewConfig
+
+    d = _defaults(ViewConfig)
+    p.add_argument("--host", default=d["host"],
+                   help=f"address to bind (default {d['host']}; any other address, e.g. 0.0.0.0 = reachable "
+                        "from the network, needs the token printed in the URL)")
+    p.add_argument("--port", type=int, default=d["port"], help=f"port (default {d['port']})")
+    p.add_argument("--export-dir", default=d["export_dir"],
+                   help=f"where exported videos and .rrd files go (default ./{d['export_dir']})")
+    p.add_argument("--max-clients", type=int, default=d["max_clients"],
+                   help=f"browser tabs served at once; more are told the viewer is full (default {d['max_clients']})")
+    p.add_argument("--warmup", type=int, default=d["warmup"],
+                   help=f"real frames the posterior sees before imagining (default {d['warmup']})")
 
     p = add("decode", cmd_decode, "Render real episodes beside decoded reconstructions and imagined rollouts "
                                   "(mp4, webm, png grids, summary.json with quality metrics).")
@@ -502,6 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sampling steps for decoders that take them (diffusion)")
     p.add_argument("--fps", type=float, default=10.0, help="video frame rate (default 10 = real time)")
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier decode output in --out (its episode folders and summary.json)")
     p.add_argument("--json", action="store_true", help="print summary.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
@@ -574,6 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8080, help="viewer port on 127.0.0.1 (default 8080)")
     p.add_argument("--checkpoints", default=None, help="folder with small-wm/ and small-bc/ (default: the shipped)")
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes (default 2)")
+    p.add_argument("--overwrite", action="store_true", help="rerun into the --out of an earlier demo")
     p.add_argument("--quiet", action="store_true", help="no stage headers or progress bars")
 
     from wmgen.fidelity.plans import PLANS
@@ -634,7 +665,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if os.environ.get("WMGEN_DEBUG"):
             raise
         print(f"wmgen {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return getattr(e, "exit_code", 2)  # 2: the arguments; 1: damaged data (CorruptDataError, ...)
+    except OSError as e:  # the disk, permissions, a damaged file h5py or torch could not read
+        if os.environ.get("WMGEN_DEBUG"):
+            raise
+        print(f"wmgen {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"wmgen {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -30,6 +30,8 @@ from pathlib import Path
 from wmgen.errors import WmgenError
 
 TINY_ENV = "WMGEN_DEMO_TINY"
+DEMO_FILE = "demo.json"
+"""What a demo's folder holds: {complete, written}; --overwrite reruns only into such a folder."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,7 @@ class DemoConfig:
     progress: bool = True
     checkpoints: str | None = None  # folder holding small-wm/ and small-bc/ (default: the shipped ones)
     workers: int = 2
+    overwrite: bool = False  # rerun into an earlier demo's ``out`` (its tiny checkpoints are reused)
 
     @property
     def is_tiny(self) -> bool:
@@ -108,7 +111,7 @@ def _counterfactual_video(out: Path, wm: str, scale: _Scale, progress: bool) -> 
     from wmgen.studio.decode import DecodeConfig, run_decode
 
     summary = run_decode(DecodeConfig(
-        out=str(out / "decode"), checkpoint=wm, scenario="highway", seed=50_000_000, frames=scale.decode_frames,
+        out=str(out / "decode"), overwrite=True, checkpoint=wm, scenario="highway", seed=50_000_000, frames=scale.decode_frames,
         warmup=scale.warmup, horizon=scale.horizon, imagine=("push:30@0-2", "push:-30@0-2"), progress=progress,
     ))
     files = []
@@ -122,13 +125,18 @@ def run_demo(cfg: DemoConfig) -> dict:
     """Run the stages (module docstring); returns {what: path} of everything written."""
     from wmgen.eval.runner import EvalConfig, run_eval
     from wmgen.eval.table import comparison_table
+    from wmgen.fileio import atomic_write_json, check_output_dir
     from wmgen.report import ReportConfig, build_report, json_path
 
     t0 = time.perf_counter()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(cfg.out, overwrite=cfg.overwrite, own=DEMO_FILE)
     tiny = cfg.is_tiny
     scale = TINY if tiny else FULL
+    if not tiny:
+        shipped_checkpoints(cfg.checkpoints)  # fail before anything is written
+    out.mkdir(parents=True, exist_ok=True)
+    # written first, so that a demo cut short is still known as a demo's folder (--overwrite)
+    atomic_write_json(out / DEMO_FILE, {"complete": False})
     total = 5 if tiny else 4
     n = 0
     written: dict[str, str | list[str]] = {}
@@ -171,6 +179,7 @@ def run_demo(cfg: DemoConfig) -> dict:
     if cfg.progress:
         print(f"report: {report['summary']['flags']} finding(s); open file://{html.resolve()}", flush=True)
 
+    atomic_write_json(out / DEMO_FILE, {"complete": True, "written": written})
     print(f"\nwmgen demo finished in {time.perf_counter() - t0:.0f} s; wrote:", flush=True)
     for k, v in written.items():
         for p in ([v] if isinstance(v, str) else v):

@@ -50,14 +50,132 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
     path = Path(path)
     if path.is_dir():
         raise WmgenError(f"{path}: is a directory; give a file name")
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: exists; pass --overwrite to replace it, or choose another name")
     folder = path.parent
     marks = [m for m in _PROTECTED if (folder / m).is_file()]
-    if marks:
+    if marks:  # named first: --overwrite would not help
         raise WmgenError(f"{path}: {folder} is a dataset or checkpoint folder (it holds {marks[0]}); "
                          "write outputs elsewhere")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists; pass --overwrite to replace it, or choose another name")
     existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise WmgenError(f"{path}: cannot write into {existing} (not a writable folder)")
+    return path
+
+
+_RUN_MARKS = ("latest.json", "train_config.json")
+"""Files that mark a training run folder (``wmgen train``, ``train-vae``, ``train-decoder``)."""
+_RUN_OWN = frozenset({"train_config.json", "metrics.jsonl", "train_summary.json"})
+"""What a run folder holds before its first checkpoint: such a folder is a start that failed."""
+
+
+def _marks(folder: Path, names) -> list[str]:
+    """The marks in ``folder``; the generic names count only with wmgen's content, so that a
+    web project's manifest.json above the output is no reason to refuse it."""
+    found = []
+    for m in names:
+        path = folder / m
+        if not path.is_file():
+            continue
+        if m == "manifest.json" and not any(folder.glob("shard_*.h5")):
+            try:
+                if json.loads(path.read_text()).get("format") != "wmgen-episodes":
+                    continue
+            except (OSError, ValueError, AttributeError):
+                continue
+        if m == "latest.json":
+            try:
+                if "checkpoint" not in json.loads(path.read_text()):
+                    continue
+            except (OSError, ValueError, TypeError):
+                pass  # a damaged latest.json still marks a run
+        found.append(m)
+    return found
+
+
+def marked_ancestor(path: str | os.PathLike, names=_PROTECTED) -> tuple[Path, str] | None:
+    """The nearest existing folder above ``path`` (not ``path`` itself) that holds one of
+    ``names``, and the file found; None when there is none."""
+    path = Path(os.path.abspath(path))
+    for folder in path.parents:
+        if folder.is_dir():
+            found = _marks(folder, names)
+            if found:
+                return folder, found[0]
+    return None
+
+
+def unfinished_run(path: Path) -> bool:
+    """A run folder that holds no checkpoint yet (only train_config.json / metrics / a temp step):
+    what a training start that failed leaves; starting afresh there loses nothing."""
+    names = {p.name for p in path.iterdir()}
+    return bool(names) and "latest.json" not in names and all(
+        n in _RUN_OWN or (n.startswith(".step_") and n.endswith(".tmp")) for n in names
+    )
+
+
+def check_output_dir(
+    path: str | os.PathLike,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+    kind: str = "folder",
+    own: str | None = None,
+) -> Path:
+    """Check an output folder before any work; returns the path.
+
+    ``kind``: "dataset" (``wmgen collect``), "run" (the trainers) or "folder" (any other
+    command's output folder). Refused always: a path that is a file; a folder inside a dataset
+    or checkpoint folder; a dataset or checkpoint folder itself (except the dataset ``collect
+    --resume`` finishes); a run inside a run; an unwritable place. An existing, non-empty
+    folder is refused (FileExistsError) unless ``resume`` (runs, datasets: the trainer or
+    collector then checks its arguments) or ``overwrite`` (plain folders, and only when the
+    folder holds ``own``, the summary the command writes there, so nothing foreign is replaced).
+    A run folder must be a run (hold train_config.json) to be resumed or restarted.
+    A run folder that a failed start left behind (``unfinished_run``) may be started afresh.
+    ``resume`` on a missing run folder is a FileNotFoundError.
+    """
+    from wmgen.errors import WmgenError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise WmgenError(f"{path}: is a file, not a folder; give a folder name")
+    above = marked_ancestor(path)
+    if above is not None:
+        raise WmgenError(f"{path}: inside {above[0]}, a dataset or checkpoint folder (it holds {above[1]}); "
+                         "write outputs elsewhere")
+    marks = _marks(path, _PROTECTED) if path.is_dir() else []
+    if marks and not (kind == "dataset" and marks == ["manifest.json"]):  # collect decides on its own
+        what = "dataset" if marks == ["manifest.json"] else "checkpoint"
+        hint = " (give its run folder to --resume)" if kind == "run" and what == "checkpoint" else ""
+        raise WmgenError(f"{path}: is a {what} folder (it holds {marks[0]}); write outputs elsewhere{hint}")
+    if kind == "run":
+        above = marked_ancestor(path, _RUN_MARKS)
+        if above is not None:
+            raise WmgenError(f"{path}: inside {above[0]}, a training run (it holds {above[1]}); "
+                             "a run cannot live inside another: choose a --out outside it")
+    if path.is_dir():
+        runs = _marks(path, _RUN_MARKS)
+        if runs and kind != "run":
+            raise WmgenError(f"{path}: is a training run (it holds {runs[0]}); write outputs elsewhere")
+        if any(path.iterdir()):
+            if kind == "run" and not runs:
+                raise FileExistsError(f"{path} exists and is not empty, and is not a training run (no "
+                                      "train_config.json); pick a new --out")
+            if kind == "run" and not resume and not unfinished_run(path):
+                raise FileExistsError(
+                    f"{path} exists and is not empty; pass --resume to continue it or pick a new --out")
+            if kind == "folder" and not overwrite:
+                raise FileExistsError(
+                    f"{path}: exists and is not empty; pass --overwrite to replace it, or choose another --out")
+            if kind == "folder" and own is not None and not (path / own).is_file():
+                raise WmgenError(f"{path}: not an earlier output of this command (no {own}); "
+                                 "--overwrite replaces only those: choose another --out")
+    elif resume and kind == "run":
+        raise FileNotFoundError(f"{path}: nothing to resume (the directory does not exist)")
+    existing = path
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
     if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):

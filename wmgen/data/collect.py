@@ -46,6 +46,7 @@ from wmgen.data.format import (
 )
 from wmgen.data.manifest import Manifest
 from wmgen.data.synthetic import synthetic_drive  # noqa: F401  (re-exported)
+from wmgen.fileio import check_output_dir
 from wmgen.sim.config import SENSOR_PRESETS, SensorConfig
 from wmgen.sim.drive import DriveRecord, DriveSpec, check_action_noise, record_drive
 
@@ -53,6 +54,10 @@ DriveFn = Callable[[DriveSpec, SensorConfig], DriveRecord]
 SEED_STRIDE = 100003
 """Drive i gets seed ``cfg.seed * SEED_STRIDE + i``: distinct datasets never share seeds
 unless they have more than SEED_STRIDE drives."""
+SEED_MAX = 2**32 - 1
+"""The largest simulator seed (numpy's legacy seeding and most tools take 32-bit seeds)."""
+MAX_STEPS = 36_000
+"""Frames per drive at most (an hour at 10 Hz): a drive is held in memory until its shard is written."""
 _THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
@@ -79,9 +84,22 @@ class CollectConfig:
             raise ValueError(
                 f"preset {self.preset!r} unknown; choose one of {sorted(SENSOR_PRESETS)}"
             )
+        for name in ("episodes", "steps", "drives_per_shard", "seed", "workers"):
+            if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
+                raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
         for name in ("episodes", "steps", "drives_per_shard"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.episodes > SEED_STRIDE:  # more would reuse the drive seeds of the dataset with seed + 1
+            raise ValueError(f"episodes must be <= {SEED_STRIDE} (drive i has seed seed*{SEED_STRIDE} + i), "
+                             f"got {self.episodes}; collect more datasets with other --seed values")
+        if self.steps > MAX_STEPS:
+            raise ValueError(f"steps must be <= {MAX_STEPS} frames per drive ({MAX_STEPS // 600} min at 10 Hz), "
+                             f"got {self.steps}")
+        top = (SEED_MAX - (self.episodes - 1)) // SEED_STRIDE
+        if not 0 <= self.seed <= top:
+            raise ValueError(f"seed must be in [0, {top}] (drive seeds seed*{SEED_STRIDE} + i must lie in "
+                             f"[0, 2**32)), got {self.seed}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0 (0 = in-process), got {self.workers}")
         for name in ("scenarios", "appearances"):
@@ -303,22 +321,41 @@ def _open_manifest(out: Path, cfg: CollectConfig, args: dict, sensors: dict) -> 
                 + "); repeat the original arguments or choose another --out"
             )
         return manifest
+    collection_id = _collection_id(args, sensors)
     if entries:
-        raise DatasetError(
-            f"{out}: not empty but has no {MANIFEST_NAME}; not a wmgen dataset: "
-            "empty it or choose another --out"
-        )
+        _check_adoptable(out, entries, collection_id)
     out.mkdir(parents=True, exist_ok=True)
     manifest = Manifest(
         sensor_config=sensors,
         collect_args=args,
         plan=make_plan(args),
         num_shards=cfg.num_shards,
-        collection_id=_collection_id(args, sensors),
+        collection_id=collection_id,
         appearance_split=_appearance_split(args["appearances"]),
     )
     manifest.save(out)
     return manifest
+
+
+def _check_adoptable(out: Path, entries: list[Path], collection_id: str) -> None:
+    """A folder without a manifest is resumed only when it holds nothing but shards of this very
+    collection (their collection_id attr is the digest of these arguments): the manifest is then
+    rebuilt around them, each shard fully validated before it is kept."""
+    hint = ("empty it or choose another --out (or, if it held a dataset whose manifest.json was lost, "
+            f"run `wmgen info {out} --repair-manifest`)")
+    for path in sorted(entries):
+        if not (path.is_file() and path.name.startswith("shard_") and path.suffix == ".h5"):
+            raise DatasetError(f"{out}: not empty but has no {MANIFEST_NAME} ({path.name} is not a shard); {hint}")
+        try:
+            with open_shard(path) as f:
+                cid = f.attrs.get("collection_id")
+        except OSError:
+            cid = None
+        if cid != collection_id:
+            raise DatasetError(
+                f"{out}: not empty but has no {MANIFEST_NAME}, and {path.name} is not a shard of a collection "
+                f"with these arguments (collection_id differs); repeat the original arguments, or {hint}"
+            )
 
 
 def _save_merged(out: Path, manifest: Manifest, mine: range) -> None:
@@ -365,6 +402,7 @@ def collect(
     args = cfg.dataset_args()
     if drive_fn is record_drive:
         _check_names(args)
+    check_output_dir(out, resume=cfg.resume, kind="dataset")
     manifest = _open_manifest(out, cfg, args, sensors)
     start, end = cfg.shard_range or (0, manifest.num_shards)
     shards = range(start, min(end, manifest.num_shards))

@@ -43,7 +43,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from wmgen.data.format import DatasetError, drive_key, validate_shard
+from wmgen.data.format import MANIFEST_NAME, CorruptDataError, drive_key, file_sha256, validate_shard
+from wmgen.data.info import foreign_files
 from wmgen.data.manifest import Manifest
 
 _READ_FIELDS = ("rgb", "bev", "route", "speed", "action", "applied_action", "ego_motion")
@@ -61,6 +62,9 @@ class EpisodeWindowDataset(Dataset):
         exclude_crashed: drop drives that ended in a failure (a crash or leaving the road).
         validate: check format version, fields, dtypes and shapes of every shard against
             the manifest's sensor config on open (metadata only; raises ``DatasetError``).
+        verify: also check every shard's sha256 against the manifest and refuse files that do
+            not belong to the dataset, the rules of ``wmgen info`` (reads every byte once; the
+            trainers use it). Raises ``CorruptDataError``.
     """
 
     def __init__(
@@ -72,6 +76,7 @@ class EpisodeWindowDataset(Dataset):
         appearances: Iterable[str] | None = None,
         exclude_crashed: bool = True,
         validate: bool = True,
+        verify: bool = False,
     ):
         if window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
@@ -91,12 +96,16 @@ class EpisodeWindowDataset(Dataset):
             )
         keep_scen = None if scenarios is None else set(scenarios)
         keep_app = None if appearances is None else set(appearances)
-        problems: list[str] = []
+        problems: list[str] = foreign_files(self.root, manifest) if verify else []
         windows: list[tuple[int, int, int]] = []  # (shard, drive, start)
         self.drives: list[dict] = []
         for k in sorted(manifest.shards):
             entry = manifest.shards[k]
             path = self.root / entry["file"]
+            if verify and (not path.is_file() or file_sha256(path) != entry["sha256"]):
+                problems.append(f"{path}: " + ("missing" if not path.is_file() else
+                                f"damaged or replaced (its sha256 differs from {MANIFEST_NAME})"))
+                continue
             if validate:
                 problems += validate_shard(
                     path,
@@ -114,8 +123,11 @@ class EpisodeWindowDataset(Dataset):
                 self.drives.append(d)
                 windows += [(k, d["index"], s) for s in range(0, d["frames"] - window + 1, stride)]
         if problems:
-            raise DatasetError(
-                f"{self.root}: {len(problems)} problem(s):\n  " + "\n  ".join(problems)
+            fix = f"; run `wmgen info {self.root}` for what to do" if verify else ""
+            if len(problems) == 1:
+                raise CorruptDataError(problems[0] + fix)
+            raise CorruptDataError(
+                f"{self.root}: {len(problems)} problem(s){fix}:\n  " + "\n  ".join(problems)
             )
         self._files_by_shard = {
             k: str(self.root / manifest.shards[k]["file"]) for k in manifest.shards
@@ -139,15 +151,21 @@ class EpisodeWindowDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         shard, drive, start = (int(v) for v in self._windows[i])
-        g = self._group(shard, drive)
-        s = slice(start, start + self.window)
-        raw = {name: g[name][s] for name in _READ_FIELDS}
-        if drive not in self._constants:
-            c = g["constants"]
-            self._constants[drive] = (
-                torch.from_numpy(c["intrinsics"][()].astype(np.float32)),
-                torch.from_numpy(c["extrinsics"][()].astype(np.float32)),
-            )
+        try:
+            g = self._group(shard, drive)
+            s = slice(start, start + self.window)
+            raw = {name: g[name][s] for name in _READ_FIELDS}
+            if drive not in self._constants:
+                c = g["constants"]
+                self._constants[drive] = (
+                    torch.from_numpy(c["intrinsics"][()].astype(np.float32)),
+                    torch.from_numpy(c["extrinsics"][()].astype(np.float32)),
+                )
+        except (OSError, KeyError) as err:  # a damaged compressed chunk or group (h5py)
+            raise CorruptDataError(
+                f"{self._files_by_shard[shard]}: drive {drive_key(drive)} cannot be read ({err}); the shard "
+                f"is damaged: run `wmgen info {self.root}`"
+            ) from None
         intrinsics, extrinsics = self._constants[drive]
         # Conversions in numpy: torch's elementwise kernels on such small tensors cost ~100x more.
         rgb = raw["rgb"].transpose(0, 1, 4, 2, 3)  # (T, NCAM, H, W, 3) -> (T, NCAM, 3, H, W)

@@ -65,6 +65,12 @@ class DatasetError(ValueError):
     """A dataset directory, manifest or shard is missing, foreign or inconsistent."""
 
 
+class CorruptDataError(DatasetError):
+    """A dataset's files are damaged or foreign (bad data, not bad arguments): the CLI exits 1."""
+
+    exit_code = 1
+
+
 def shard_name(index: int) -> str:
     return f"shard_{index:06d}.h5"
 

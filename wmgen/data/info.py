@@ -16,8 +16,10 @@ from pathlib import Path
 
 from wmgen.data.format import (
     MANIFEST_NAME,
+    CorruptDataError,
     DatasetError,
     file_sha256,
+    shard_entry,
     shard_name,
     validate_shard,
 )
@@ -144,16 +146,27 @@ def validate_dataset(root: str | os.PathLike) -> list[str]:
                     "corrupt or was replaced; delete it and run `wmgen collect ... --resume`"
                 )
         problems += validate_shard(path, m.sensor_config, expected_drives=drives)
+    for path in sorted(root.glob("*.tmp")):
+        problems.append(
+            f"{path}: leftover temporary file of an interrupted collection; "
+            "`wmgen collect ... --resume` removes it (or delete it)"
+        )
+    return problems + foreign_files(root, m)
+
+
+def foreign_files(root: str | os.PathLike, m: Manifest) -> list[str]:
+    """Files and folders in a dataset directory that do not belong to it (shards outside the
+    plan, anything that is not the manifest or a planned shard; temp files of a collection in
+    progress are not counted): one problem line each. ``wmgen info`` and training refuse them."""
+    root = Path(root)
+    problems = []
     for path in sorted(root.iterdir()):
         match = _SHARD_RE.match(path.name)
-        if path.name == MANIFEST_NAME or (match and int(match.group(1)) in planned):
+        if path.name == MANIFEST_NAME or path.name.endswith(".tmp"):
             continue
-        if path.name.endswith(".tmp"):
-            problems.append(
-                f"{path}: leftover temporary file of an interrupted collection; "
-                "`wmgen collect ... --resume` removes it (or delete it)"
-            )
-        elif match:
+        if match and int(match.group(1)) < m.num_shards:
+            continue
+        if match:
             problems.append(
                 f"{path}: shard {int(match.group(1))} is not in the plan ({m.num_shards} shards); "
                 "it belongs to another collection: move it out of the dataset"
@@ -169,3 +182,163 @@ def validate_dataset(root: str | os.PathLike) -> list[str]:
 def info_json(root: str | os.PathLike) -> str:
     """``dataset_info`` as indented JSON (for ``wmgen info --json``)."""
     return json.dumps(dataset_info(root), indent=1)
+
+
+def repair_manifest(root: str | os.PathLike) -> list[str]:
+    """Rebuild a lost or unreadable ``manifest.json`` from the shards' own metadata; returns what
+    was done, one line each.
+
+    Every shard stores its index, the collection's sensor config and collection_id (a digest of
+    the collect arguments), and per drive its plan index, scenario, seed, appearance, requested
+    steps, disturbances and action noise. From those the collect arguments are inferred (the plan
+    is round-robin: ``wmgen.data.collect.make_plan``) and accepted only when their digest equals
+    the shards' collection_id, so the rebuilt manifest is the one ``wmgen collect`` wrote. Shards
+    that fail validation are left out (``wmgen collect ... --resume`` redoes them); nothing is
+    deleted. A readable manifest is never replaced.
+    """
+    from wmgen.data.collect import _appearance_split, _collection_id, make_plan
+
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: not a directory")
+    path = root / MANIFEST_NAME
+    if path.is_file():
+        try:
+            Manifest.load(root)
+        except DatasetError:
+            pass
+        else:
+            raise DatasetError(f"{path}: present and readable, nothing to repair; `wmgen info {root}` checks "
+                               "the shards against it")
+    shards = sorted(p for p in root.iterdir() if _SHARD_RE.match(p.name))
+    if not shards:
+        raise DatasetError(f"{root}: no shard_NNNNNN.h5 files to rebuild a manifest from")
+    notes, good = [], []
+    for p in shards:
+        problems = validate_shard(p)
+        if problems:
+            notes.append(f"left out {p.name} (re-collect it with `wmgen collect ... --resume`): {problems[0]}")
+        else:
+            good.append(p)
+    if not good:
+        raise CorruptDataError(f"{root}: no valid shard to rebuild a manifest from; " + "; ".join(notes))
+    shard_meta = [_shard_meta(p) for p in good]
+    ids = {m["collection_id"] for m in shard_meta}
+    sensors = {json.dumps(m["sensors"], sort_keys=True) for m in shard_meta}
+    if len(ids) > 1 or len(sensors) > 1:
+        raise CorruptDataError(f"{root}: its shards come from {len(ids)} different collections (collection_id "
+                               "differs); move the foreign ones out first")
+    args = _infer_args(shard_meta)
+    if args is None:
+        raise DatasetError(
+            f"{root}: the collect arguments cannot be recovered from the shards alone (e.g. the last shards are "
+            "missing); run `wmgen collect` with the original arguments and --resume: it adopts the shards of "
+            "that collection"
+        )
+    sensors = shard_meta[0]["sensors"]
+    entries = {m["index"]: shard_entry(p) for m, p in zip(shard_meta, good)}
+    manifest = Manifest(
+        sensor_config=sensors, collect_args=args, plan=make_plan(args),
+        num_shards=-(-args["episodes"] // args["drives_per_shard"]),
+        collection_id=_collection_id(args, sensors), appearance_split=_appearance_split(args["appearances"]),
+        shards=entries,
+    )
+    manifest.save(root)
+    return notes + [f"rebuilt {path} from {len(entries)} shard(s): " + ", ".join(
+        f"{k}={v}" for k, v in args.items() if k != "appearances") + f", appearances={args['appearances']}"]
+
+
+def _shard_meta(path: Path) -> dict:
+    from wmgen.data.format import open_shard
+
+    with open_shard(path) as f:
+        drives = []
+        for key in sorted(f["drives"]):
+            a = f["drives"][key].attrs
+            drives.append({
+                "index": int(a["drive_index"]), "scenario": str(a["scenario"]), "seed": int(a["seed"]),
+                "appearance": str(a["appearance"]),
+                "steps": int(a["requested_steps"]) if "requested_steps" in a else None,
+                "disturbances": json.loads(str(a.get("disturbances", "[]")) or "[]"),
+                "action_noise": tuple(json.loads(str(a["action_noise"]))) if "action_noise" in a else (0.0, 0.0),
+            })
+        return {"index": int(f.attrs["shard_index"]), "collection_id": str(f.attrs.get("collection_id", "")),
+                "sensors": json.loads(f.attrs["sensor_config"]), "drives": drives}
+
+
+def _round_robin(values: dict[int, str], period_of, default: list[str]) -> list[list[str]]:
+    """Candidate lists L with values[i] == L[period_of(i, len(L))] for every observed i: the
+    default list first, then the shortest lists the observations pin down."""
+    out = []
+    if default and all(default[period_of(i, len(default))] == v for i, v in values.items()):
+        out.append(tuple(default))
+    for n in range(1, len(values) + 1):
+        slots: dict[int, str] = {}
+        if all(slots.setdefault(period_of(i, n), v) == v for i, v in values.items()) and len(slots) == n:
+            out.append(tuple(slots[k] for k in range(n)))
+    return [list(c) for c in dict.fromkeys(out)]
+
+
+def _infer_args(shard_meta: list[dict]) -> dict | None:
+    """The collect arguments whose digest is the shards' collection_id, or None."""
+    from wmgen.data.collect import SEED_STRIDE, _collection_id
+    from wmgen.sim.config import SENSOR_PRESETS
+
+    sensors = shard_meta[0]["sensors"]
+    target = shard_meta[0]["collection_id"]
+    presets = [n for n, c in SENSOR_PRESETS.items() if json.loads(json.dumps(c.to_dict())) == sensors]
+    drives = sorted((d for m in shard_meta for d in m["drives"]), key=lambda d: d["index"])
+    seeds = {(d["seed"] - d["index"]) // SEED_STRIDE for d in drives}
+    steps = {d["steps"] for d in drives}
+    noise = {d["action_noise"] for d in drives}
+    spans = {json.dumps(d["disturbances"]) for d in drives}
+    if not presets or len(seeds) != 1 or len(steps) != 1 or len(noise) != 1 or len(spans) != 1:
+        return None
+    by_shard = {m["index"]: sorted(d["index"] for d in m["drives"]) for m in shard_meta}
+    # drives per shard: shard k > 0 starts at drive k·D; a shard 0 alone only bounds it from below
+    per = {ix[0] // k for k, ix in by_shard.items() if k > 0 and ix}
+    low = max(len(ix) for ix in by_shard.values())
+    per_candidates = sorted(per) if per else [low] + [n for n in (2, 4, 8, 16, 32, 64, 100, 128, 256) if n > low]
+    last = max(by_shard)
+    scen = {d["index"]: d["scenario"] for d in drives}
+    apps = {d["index"]: d["appearance"] for d in drives}
+    disturb = _disturbance_specs(drives[0]["disturbances"])
+    try:
+        from wmgen.sim.appearance import TRAIN_APPEARANCES
+        from wmgen.sim.scenarios import training_scenarios
+
+        default_scen, default_apps = training_scenarios(), list(TRAIN_APPEARANCES)
+    except ImportError:
+        default_scen, default_apps = [], []
+    for dps in per_candidates:
+        tail = by_shard[last]
+        if len(tail) < dps:  # a partial last shard ends the plan
+            episodes_options = [tail[-1] + 1]
+        else:
+            episodes_options = range((last + 1) * dps, min(SEED_STRIDE, (last + 1) * dps + 4096) + 1)
+        for scenarios in _round_robin(scen, lambda i, n: i % n, default_scen):
+            s = len(scenarios)
+            for appearances in _round_robin(apps, lambda i, n, s=s: (i // s) % n, default_apps):
+                for spec in disturb:
+                    base = {
+                        "preset": presets[0], "scenarios": scenarios, "episodes": 0, "steps": next(iter(steps)),
+                        "seed": next(iter(seeds)), "drives_per_shard": dps, "appearances": appearances,
+                        "disturbances": spec,
+                        **({"action_noise": list(next(iter(noise)))} if any(next(iter(noise))) else {}),
+                    }
+                    for episodes in episodes_options:
+                        args = {**base, "episodes": episodes}
+                        for preset in presets:
+                            if _collection_id({**args, "preset": preset}, sensors) == target:
+                                return {**args, "preset": preset}
+    return None
+
+
+def _disturbance_specs(items: list[dict]) -> list[str]:
+    """Text forms (``wmgen.sim.disturbance``) a stored schedule may have been given in."""
+    if not items:
+        return [""]
+    full = ",".join(f"{d['angle_deg']:g}@{d['start']}:{d['duration']}" for d in items)
+    short = ",".join(f"{d['angle_deg']:g}@{d['start']}" + ("" if d["duration"] == 3 else f":{d['duration']}")
+                     for d in items)
+    return list(dict.fromkeys([full, short]))

@@ -52,6 +52,15 @@ class EvalConfig:
         for name in ("seeds", "episodes", "steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"eval.{name} must be >= 1, got {getattr(self, name)}")
+        # the seed layout BASE + 10_000·group + 100·scenario + episode: more would reuse seeds
+        if self.episodes > 100 or len(self.scenarios) > 100:
+            raise ValueError(f"eval: at most 100 episodes and 100 scenarios (drive seeds are {EVAL_SEED_BASE} + "
+                             f"10000·group + 100·scenario + episode), got {self.episodes} and {len(self.scenarios)}")
+        if EVAL_SEED_BASE + 10_000 * self.seeds > 2**32:
+            raise ValueError(f"eval.seeds must be <= {(2**32 - EVAL_SEED_BASE) // 10_000} (drive seeds stay "
+                             f"below 2**32), got {self.seeds}")
+        if self.steps > 36_000:
+            raise ValueError(f"eval.steps must be <= 36000 frames (an hour at 10 Hz), got {self.steps}")
         if (self.video_dir or self.rerun) and self.record_drives < 1:
             raise ValueError(f"eval.record_drives must be >= 1 with --video or --rerun, got {self.record_drives}")
         if self.rerun and not str(self.rerun).endswith(".rrd"):
@@ -281,9 +290,26 @@ def _write_recordings(cfg: EvalConfig, agent_info: dict, recorded: list, camera_
     return out
 
 
+def check_outputs(cfg: EvalConfig, overwrite: bool = False) -> None:
+    """The output policy of an evaluation (``wmgen.fileio``), before any drive: the results file,
+    the video folder and the .rrd. With ``overwrite`` existing ones may be replaced; never a
+    directory for a file, nor anything inside a dataset or checkpoint folder."""
+    from wmgen.fileio import check_output, check_output_dir
+
+    check_output(cfg.out, overwrite)
+    if cfg.video_dir:
+        check_output_dir(cfg.video_dir, overwrite=overwrite)
+    if cfg.rerun:
+        check_output(cfg.rerun, overwrite)
+
+
 def run_eval(cfg: EvalConfig) -> dict:
+    """Drive the plan and write ``cfg.out`` (existing outputs are replaced: callers that must not
+    replace them call ``check_outputs`` first, as ``wmgen eval`` does)."""
     from wmgen.sim.disturbance import parse_disturbances
     from wmgen.sim.scenarios import get_scenario
+
+    check_outputs(cfg, overwrite=True)  # a directory, a dataset/checkpoint folder, unwritable: fail now
 
     for sc in cfg.scenarios:
         get_scenario(sc)

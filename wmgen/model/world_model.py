@@ -19,7 +19,9 @@ Imagination (``imagine``): prior rollouts under given actions or the policy.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+import types
+import typing
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Callable
 
 import torch
@@ -31,7 +33,6 @@ from wmgen.decoders.registry import build_decoder
 from wmgen.model.encoder import EncoderConfig, PerceptionEncoder
 from wmgen.model.policy import DrivingPolicy, PolicyConfig
 from wmgen.model.rssm import RSSM, Gaussian, RSSMConfig, gaussian_kl
-from wmgen.model.vit import ViTConfig
 
 MODES = ("wm", "bc")
 
@@ -131,6 +132,7 @@ class WorldModelConfig:
     bev_classes: int = 5
 
     def __post_init__(self) -> None:
+        check_field_types(self, "model")
         if self.mode not in MODES:
             raise ValueError(f"model.mode must be one of {MODES}, got {self.mode!r}")
         if not 0.0 <= self.switch_prob <= 1.0:
@@ -145,17 +147,132 @@ class WorldModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "WorldModelConfig":
-        """Rebuild from ``to_dict`` output; unknown fields are an error naming them."""
-        d = dict(d)
-        try:
-            enc = dict(d.pop("encoder"))
-            enc["vit"] = ViTConfig(**enc["vit"])
-            return cls(
-                encoder=EncoderConfig(**enc), rssm=RSSMConfig(**d.pop("rssm")),
-                policy=PolicyConfig(**d.pop("policy")), loss=LossConfig(**d.pop("loss")), **d,
-            )
-        except (KeyError, TypeError) as e:
-            raise ValueError(f"model config: {e}; the config was written by another wmgen version") from e
+        """Rebuild from ``to_dict`` output. Every field must be there with its type (ints are
+        taken for floats), except those in ``OPTIONAL_FIELDS``; unknown, missing and wrongly
+        typed fields are a ValueError naming the field."""
+        return _from_dict(cls, d, "model")
+
+
+OPTIONAL_FIELDS = frozenset({
+    "encoder.scene_queries", "rssm.init_std", "loss.policy_kl_grad", "loss.history_kl_grad",
+    "loss.kl_applied", "loss.recover_weight", "loss.recover_horizon", "loss.recover_push",
+    "loss.recover_push_frames",
+})
+"""Fields added after the first checkpoints were written: when a config.json lacks one, its
+default reproduces what that older wmgen did. Any other missing field is an error."""
+_NON_NEGATIVE_INTS = frozenset({"extra_dim"})  # every other int field of the model is a size >= 1
+
+
+def _type_name(hint) -> str:
+    args = typing.get_args(hint)
+    if args:
+        return " or ".join(_type_name(a) for a in args)
+    return "null" if hint is type(None) else getattr(hint, "__name__", str(hint))
+
+
+def _coerce(value, hint):
+    """``value`` as a value of ``hint`` (an int is taken for a float), or raise TypeError."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        for a in args:
+            try:
+                return _coerce(value, a)
+            except TypeError:
+                pass
+        raise TypeError
+    if hint is type(None):
+        if value is None:
+            return None
+        raise TypeError
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return float(value)
+        ok = isinstance(value, float)
+    elif hint in (str, dict, list, tuple) or typing.get_origin(hint) in (dict, list, tuple):
+        base = typing.get_origin(hint) or hint
+        ok = isinstance(value, (list, tuple) if base in (list, tuple) else base)
+    elif is_dataclass(hint):
+        ok = isinstance(value, hint)
+    else:
+        return value  # an annotation this check does not know: left to the field's own checks
+    if not ok:
+        raise TypeError
+    return value
+
+
+def check_field_value(where: str, value, hint):
+    """``value`` checked against a config field's annotation ``hint``; ValueError naming ``where``."""
+    try:
+        return _coerce(value, hint)
+    except TypeError:
+        nested = " (give its fields one by one, e.g. KEY.FIELD=VALUE)" if is_dataclass(hint) else ""
+        raise ValueError(f"{where}: expected {_type_name(hint)}, got {value!r} "
+                         f"({type(value).__name__}){nested}") from None
+
+
+def check_field_types(cfg, where: str) -> None:
+    """Every field of config dataclass ``cfg`` and its nested configs has its annotated type, and
+    every int size is >= 1 (``extra_dim`` >= 0); a ValueError names the first that is not."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in fields(cfg):
+        value, key = getattr(cfg, f.name), f"{where}.{f.name}"
+        check_field_value(key, value, hints[f.name])
+        if is_dataclass(value):
+            check_field_types(value, key)
+        _check_size(key, value)
+
+
+def _check_size(key: str, value) -> None:
+    if isinstance(value, int) and not isinstance(value, bool):
+        low = 0 if key.rpartition(".")[2] in _NON_NEGATIVE_INTS else 1
+        if value < low:
+            raise ValueError(f"{key} must be >= {low}, got {value}")
+
+
+def check_override_types(cfg, overrides: dict) -> dict:
+    """``overrides`` (dotted keys, as ``apply_overrides`` takes them) checked against the field
+    types of ``cfg``; returns them with ints taken for floats converted. Keys inside a dict field
+    (``decoder_config.*``) and unknown keys are left to ``apply_overrides``."""
+    out = {}
+    for key, value in overrides.items():
+        node, parts = cfg, key.split(".")
+        for i, part in enumerate(parts):
+            if not is_dataclass(node) or part not in {f.name for f in fields(node)}:
+                break
+            hint = typing.get_type_hints(type(node))[part]
+            if i == len(parts) - 1:
+                value = check_field_value(f"model override {key}={value!r}", value, hint)
+                _check_size(f"model override {key}", value)
+            node = getattr(node, part)
+        out[key] = value
+    return out
+
+
+def _from_dict(cls, d, where: str):
+    if not isinstance(d, dict):
+        raise ValueError(f"field {where}: expected an object of {cls.__name__} fields, got {d!r}")
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ValueError(f"field {where}.{unknown[0]} is unknown (the fields are {', '.join(names)}); "
+                         "the config was written by another wmgen version")
+    hints = typing.get_type_hints(cls)
+    kw = {}
+    for name in names:
+        key = f"{where}.{name}"
+        if name not in d:
+            if key.partition(".")[2] in OPTIONAL_FIELDS:
+                continue
+            raise ValueError(f"field {key} is missing; the file is damaged or hand-edited: restore it")
+        hint = hints[name]
+        kw[name] = _from_dict(hint, d[name], key) if is_dataclass(hint) else check_field_value(
+            f"field {key}", d[name], hint)
+        _check_size(f"field {key}", kw[name])
+    return cls(**kw)
 
 
 @dataclass

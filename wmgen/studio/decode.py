@@ -24,7 +24,9 @@ grid of a few frames side by side.
 
 from __future__ import annotations
 
+import json
 import re
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,7 +35,7 @@ import numpy as np
 import torch
 
 from wmgen.errors import WmgenError
-from wmgen.fileio import atomic_write_json
+from wmgen.fileio import atomic_write_json, check_output_dir
 from wmgen.sim.config import BEV_CLASSES
 from wmgen.sim.disturbance import MAX_STEERING_DEG
 from wmgen.studio import render
@@ -49,6 +51,7 @@ from wmgen.studio.imagine import ActionScript, imagine, parse_action_script, req
 from wmgen.studio.quality import mean_metrics, reconstruction_metrics
 
 VIDEO_EXTS = (".mp4", ".webm")
+SUMMARY = "summary.json"
 
 
 @dataclass
@@ -72,6 +75,7 @@ class DecodeConfig:
     fps: float = 10.0
     size: int = 192  # panel tile height [px]
     grid_frames: int = 6  # frames in each .png grid
+    overwrite: bool = False  # replace an earlier decode output in ``out`` (never anything else)
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -90,6 +94,10 @@ class DecodeConfig:
         ):
             if value is not None and value < low:
                 raise WmgenError(f"{name} must be >= {low}, got {value}")
+        if not 0 <= self.seed < 2**32:
+            raise WmgenError(f"--seed must be in [0, 2**32), got {self.seed}")
+        if not 0 < self.fps <= 1000:
+            raise WmgenError(f"--fps must be in (0, 1000], got {self.fps}")
         self.episodes = tuple(int(e) for e in self.episodes)
         self.imagine = tuple(self.imagine)
 
@@ -304,6 +312,7 @@ def run_decode(cfg: DecodeConfig) -> dict:
 
     from wmgen.training.checkpoint import load_model
 
+    check_output_dir(cfg.out, overwrite=cfg.overwrite, own=SUMMARY)  # before anything is loaded
     model, meta = load_model(cfg.checkpoint)
     scripts = [parse_action_script(s) for s in cfg.imagine]  # bad scripts fail before any work
     if scripts:
@@ -317,7 +326,10 @@ def run_decode(cfg: DecodeConfig) -> dict:
         get_scenario(cfg.scenario)
     episodes = _episodes(cfg, meta.get("sensors"))
     out = Path(cfg.out)
+    _clear_previous(out)
     out.mkdir(parents=True, exist_ok=True)
+    # written first, so that a run cut short is still known as this command's output (--overwrite)
+    atomic_write_json(out / SUMMARY, {"complete": False, "episodes": [name for name, _ in episodes]})
     job = _Renderer(cfg, model, decoder, scripts)
     rows = []
     bar = tqdm(
@@ -376,10 +388,28 @@ def run_decode(cfg: DecodeConfig) -> dict:
         "config": asdict(cfg),
         "metrics_mean": mean_metrics([r["reconstruction"]["metrics"] for r in rows]),
         "episodes": rows,
-        "summary": str(out / "summary.json"),
+        "summary": str(out / SUMMARY),
     }
-    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(out / SUMMARY, summary)
     return summary
+
+
+def _clear_previous(out: Path) -> None:
+    """Remove an earlier output of ``run_decode`` in ``out``: the episode folders its summary.json
+    names and the summary itself, so that no stale episode stays beside the new ones."""
+    path = out / SUMMARY
+    if not path.is_file():
+        return
+    try:
+        episodes = json.loads(path.read_text()).get("episodes", [])
+    except (ValueError, AttributeError):
+        episodes = []
+    for e in episodes:
+        name = e if isinstance(e, str) else e.get("name") if isinstance(e, dict) else None
+        # only plain names of folders right inside ``out`` (a hand-edited summary cannot reach out)
+        if isinstance(name, str) and re.fullmatch(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*", name) and (out / name).is_dir():
+            shutil.rmtree(out / name)
+    path.unlink()
 
 
 def format_summary(summary: dict) -> str:
