@@ -79,7 +79,7 @@ def test_report_has_every_section_and_a_summary(tiny_report):
         sec = report["sections"][sid]
         assert sec["available"], sid
         assert sec["method"].endswith(".") and len(sec["method"]) > 40
-    flags = sum(len(s["flags"]) for s in report["sections"].values())
+    flags = sum(len(s["flags"]) + len(s["safety"]) for s in report["sections"].values())
     assert report["summary"]["flags"] == flags == len(report["summary"]["findings"])
     assert {d["appearance"] for d in report["drives"]} == {"clear", "night", "dense_fog"}
     assert set(report["sections"]["surprise"]["thresholds"]) == {"kl_sigma", "kl_threshold"}
@@ -137,7 +137,9 @@ def test_videos_are_webm_that_decode(tiny_report, tmp_path):
     html, _ = tiny_report
     uris = [a["src"] for t, a in _parse(html).tags if t == "source"]
     assert len(uris) == 4 + FIDELITY_CLIPS  # one per push, then the worst forks (sections in page order)
-    assert _webm_frames(uris[1], tmp_path / "push.webm")[0] == 8  # the horizon
+    frames, width = _webm_frames(uris[1], tmp_path / "push.webm")
+    assert frames == 8  # the horizon
+    assert width >= 2 * 2 * 32  # two 32-px tiles (decoded camera, decoded BEV), each at least doubled
     frames, width = _webm_frames(uris[4], tmp_path / "fork.webm")
     assert frames == 11  # the last real frame and 1 s at 10 Hz
     assert width >= 4 * 2 * 32  # four 32-px tiles (two cameras, two BEVs), each at least doubled
@@ -289,20 +291,21 @@ def test_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
 # ----------------------------------------------------------------------------- decoded-BEV readings
 
 
-def _lane_raster(size=64, res=0.5, ego_row=0.75, offset_m=0.0, heading_deg=0.0, markings=True):
-    """A straight 3-lane road (4 m lanes) whose middle lane centre sits offset_m right of the ego
-    (so the ego is offset_m left of it) and turned heading_deg relative to the ego."""
+def _lane_raster(size=64, res=0.5, ego_row=0.75, offset_m=0.0, heading_deg=0.0, markings=True, lane=1):
+    """A straight 3-lane road (4 m lanes) whose lane ``lane`` (0 = left, 1 = middle, 2 = right) has
+    its centre offset_m right of the ego (so the ego is offset_m left of it), turned heading_deg
+    relative to the ego."""
     bev = np.zeros((size, size), np.uint8)
     r_ego, c_ego = ego_row * size, size / 2.0
     tan = math.tan(math.radians(heading_deg))
     for r in range(size):
         ahead_m = (r_ego - (r + 0.5)) * res
-        centre_m = offset_m - ahead_m * tan  # lane centre, metres right of the ego column
-        cols = (np.arange(size) + 0.5 - c_ego) * res - centre_m  # metres right of the lane centre
+        centre_m = offset_m - ahead_m * tan  # that lane's centre, metres right of the ego column
+        cols = (np.arange(size) + 0.5 - c_ego) * res - centre_m + 4.0 * (lane - 1)  # m right of the road centre
         bev[r][np.abs(cols) < 6.0] = analysis.ROAD
-        if markings:
+        if markings:  # on the road surface, as the renderer draws them
             for edge in (-6.0, -2.0, 2.0, 6.0):
-                bev[r][np.abs(cols - edge) < 0.5 * res + 1e-9] = analysis.MARKING
+                bev[r][(np.abs(cols - edge) < 0.5 * res + 1e-9) & (np.abs(cols) < 6.0)] = analysis.MARKING
     ego = (np.abs(np.arange(size)[None] + 0.5 - c_ego) < 1.0 / res) & \
           (np.abs(np.arange(size)[:, None] + 0.5 - r_ego) < 2.5 / res)
     bev[ego] = analysis.EGO
@@ -338,6 +341,169 @@ def test_collision_overlap_and_imagined_recovery():
     assert crash["recovered"] is False and crash["predicted_collision_step"] == 2
     blind = analysis.recovery_in_imagination([None] * 5, [False] * 5, 1, 0.75, 5.0)
     assert blind["recovered"] is None and blind["lane_visible_steps"] == 0
+
+
+def test_offset_is_measured_from_the_start_lane_not_the_road_centre():
+    # the ego in the centre of the left lane of three; the decoder draws the road without markings
+    start = analysis.start_lane(analysis.lane_pose(_lane_raster(lane=0), 0.5, 0.75))
+    assert start is not None and start.edge == 0 and abs(start.centre_from_edge_m - 2.0) <= 0.3  # left edge
+    bare = analysis.lane_pose(_lane_raster(lane=0, markings=False), 0.5, 0.75)
+    assert bare.basis == "road" and abs(bare.lateral_m - 4.0) <= 0.3  # the road's centre, not a lane's
+    p = analysis.offset_from_start_lane(bare, start)
+    assert p.basis == "edge" and abs(p.lateral_m) <= 0.3
+    drifted = analysis.offset_from_start_lane(analysis.lane_pose(_lane_raster(lane=0, offset_m=1.0, markings=False),
+                                                                 0.5, 0.75), start)
+    assert abs(drifted.lateral_m - 1.0) <= 0.3
+    # a lane change: the markings now bound the middle lane, but the offset stays from the start lane
+    changed = analysis.offset_from_start_lane(analysis.lane_pose(_lane_raster(lane=1), 0.5, 0.75), start)
+    assert changed.basis == "edge" and abs(changed.lateral_m + 4.0) <= 0.3
+    same = analysis.offset_from_start_lane(analysis.lane_pose(_lane_raster(lane=0, offset_m=0.5), 0.5, 0.75), start)
+    assert same.basis == "lane" and abs(same.lateral_m - 0.5) <= 0.3
+    # a no-push rollout holding its lane reads ~0 m, far inside the recovery band
+    poses = [analysis.offset_from_start_lane(bare, start)] * 5
+    hold = analysis.recovery_in_imagination(poses, [False] * 5, None, 0.75, 5.0)
+    assert hold["peak_lateral_m"] <= 0.3 and hold["recovered"] is None and hold["steps_to_recover"] is None
+
+
+def _cells(html: Path, sid: str) -> list[list[str]]:
+    """The text of every row of the section's first table (header row first)."""
+    rows = re.findall(r"<tr>(.*?)</tr>", _section_html(html, sid), re.DOTALL)
+    return [[re.sub(r"<[^>]+>", "", c) for c in re.findall(r"<t[hd]>(.*?)</t[hd]>", r, re.DOTALL)] for r in rows]
+
+
+def test_rows_without_a_push_claim_no_recovery(tiny_report):
+    html, report = tiny_report
+    rows = report["sections"]["counterfactuals"]["rows"]
+    table = _cells(html, "counterfactuals")
+    head = table[0]
+    for row, cells in zip(rows, table[1:], strict=True):
+        pushed = row["push"] in ("left", "right")
+        assert row["imagined"]["pushed"] is pushed and row["real"]["pushed"] is pushed
+        if not pushed:
+            assert row["imagined"]["recovered"] is None and row["imagined"]["steps_to_recover"] is None
+            assert row["real"]["recovered"] is None and row["real"]["peak_deviation_m"] is None
+            assert cells[head.index("imagined: recovered")] == "no push"
+            assert cells[head.index("simulator: recovered")] == "no push"
+            assert cells[head.index("steps to recover")] == "–"
+    for f in report["summary"]["findings"]:
+        assert not re.search(r"(hold|brake): .*recover", f["text"]) or "did not" not in f["text"], f
+
+
+def test_every_table_states_its_n_and_one_seed_cells_show_it(tiny_report):
+    html, report = tiny_report
+    text = html.read_text()
+    tables = re.findall(r"<table>(.*?)</table>", text, re.DOTALL)
+    assert len(tables) >= 10
+    for t in tables:
+        assert t.startswith("<caption>n = "), t[:80]
+    agent = report["sections"]["closed_loop"]["agents"][0]
+    assert agent["seed_groups"] == 1 and all(s["n"] == 1 for s in agent["summary"].values())
+    body = _section_html(html, "closed_loop")
+    assert "±" not in body.split("<table>")[1].split("</table>")[0]
+    for cells in _cells(html, "closed_loop")[1:]:
+        assert cells[1] == "–" or cells[1].endswith("(n = 1)"), cells
+
+
+def test_closed_loop_cells_show_spread_only_over_several_seed_groups():
+    from wmgen.report.html import Page
+    from wmgen.report.html_sections import closed_loop
+
+    agents = [{"label": "A", "kind": "wm", "seed_groups": 3, "drives_per_group": 2, "setting": "",
+               "summary": {"crashed": {"mean": 0.5, "std": 0.1, "n": 3}, "time_to_recover_s": {
+                   "mean": 1.2, "std": 0.0, "n": 1}}}]
+    sec = {"source": "x", "agents": agents, "rows": [{"label": "crash", "key": "crashed", "scale": 100.0,
+                                                       "format": "{:.1f}"},
+                                                      {"label": "ttr", "key": "time_to_recover_s", "scale": 1.0,
+                                                       "format": "{:.2f}"}]}
+    html = closed_loop(sec, Page({"sections": {"closed_loop": sec}}))
+    crash, ttr = [re.sub(r"<[^>]+>", "", r) for r in re.findall(r"<tr><td>.*?</tr>", html)]
+    assert "50.0 ± 10.0" in crash and "n =" not in crash  # n = the column's 3 groups, stated in the caption
+    assert "1.20 (n = 1)" in ttr and "±" not in ttr
+    assert "<caption>n = A 3 seed group(s) of 2 drive(s)" in re.sub(r"<span[^>]*>|</span>", "", html)
+
+
+def _fake_view(name, appearance, heldout, kl):
+    from types import SimpleNamespace
+
+    t = len(kl)
+    ep = SimpleNamespace(appearance=appearance, frames=t, rgb=np.zeros((t, 1, 8, 8, 3), np.uint8),
+                         bev=np.ones((t, 8, 8), np.uint8))
+    return SimpleNamespace(name=name, ep=ep, heldout_appearance=heldout, kl=np.asarray(kl, np.float64),
+                           dec_rgb=np.zeros((t, 8, 8, 3), np.uint8), dec_bev=np.ones((t, 8, 8), np.uint8))
+
+
+def test_headline_counts_the_surprising_frames_the_flag_counts():
+    from types import SimpleNamespace
+
+    from wmgen.report.sections import summarise, surprise
+
+    quiet = [1.0] * 40
+    train = _fake_view("highway clear", "clear", False, quiet[:20] + [100.0] + quiet[21:])
+    night = _fake_view("highway night", "night", True, quiet[:10] + [100.0] * 5 + quiet[15:])
+    ctx = SimpleNamespace(cfg=SimpleNamespace(warmup=2, top_surprise=2), has_prior=True, views=[train, night],
+                          train_views=[train])
+    sec, _ = surprise(ctx)
+    assert sec["frames_above"] == 1 and sec["frames_total"] == 38  # training appearance only
+    assert [r["frames_above"] for r in sec["per_appearance"]] == [1, 5]  # night counted on its own row
+    head = summarise({"sections": {"surprise": sec}})["headline"]
+    flag = next(f for f in sec["flags"] if "training-appearance frames exceed" in f)
+    assert head["kl_frames_above"] == int(flag.split()[0]) == 1
+
+
+def test_findings_are_ordered_by_severity_safety_first():
+    from wmgen.report.html import Page, _summary
+    from wmgen.report.sections import summarise
+
+    def sec(title, flags=(), safety=(), available=True):
+        return {"title": title, "flags": list(flags), "safety": list(safety), "available": available,
+                "note": "off"}
+
+    report = {"sections": {
+        "reconstruction": {**sec("Reconstruction: x", ["psnr low"]), "psnr_mean_db": 15.0, "miou_mean": 0.4},
+        "counterfactuals": {**sec("Counterfactuals: x", ["imagination ignores the push"],
+                                  [{"kind": "no_recovery", "text": "right: no recovery"},
+                                   {"kind": "off_road", "text": "left: left the road"}]),
+                            "imagined_recovered": 0, "real_recovered": 0, "pushes_total": 2},
+        "fidelity": sec("Fidelity", available=False),
+        "closed_loop": {**sec("Closed loop: x", safety=[{"kind": "crash", "text": "crash rate 50 %"}]),
+                        "agents": [{"kind": "wm", "summary": {}}]},
+        "provenance": sec("Provenance", ["no git commit"]),
+    }}
+    s = summarise(report)
+    assert [f["text"] for f in s["findings"]] == [
+        "crash rate 50 %", "left: left the road", "right: no recovery", "imagination ignores the push",
+        "psnr low", "no git commit", "Fidelity: not available — off"]
+    assert [f["severity"] for f in s["findings"]][:3] == ["safety"] * 3
+    assert s["flags"] == 6 and s["headline"]["safety_failures"] == 3
+    report["summary"] = s
+    items = re.findall(r"<li( class=\"safety\")?>(.*?)</li>", _summary(report, Page(report)))
+    assert [bool(c) for c, _ in items] == [True] * 3 + [False] * 4  # each safety failure is its own bullet, first
+    assert "left the road" in items[1][1]
+
+
+def test_safety_failures_of_the_simulator_each_get_a_sentence():
+    from wmgen.report.counterfactual import _safety_failures
+
+    off = {"pushed": True, "frames": 21, "crashed": False, "off_road": True, "recovered": False,
+           "peak_deviation_m": 22.474}
+    (f,) = _safety_failures("highway s1 clear", "left", off, 10)
+    assert f["kind"] == "off_road" and "left the road 1.0 s after the push" in f["text"] and "22.5 m" in f["text"]
+    fine = {"pushed": False, "frames": 60, "crashed": False, "off_road": False, "recovered": None,
+            "peak_deviation_m": None}
+    assert _safety_failures("highway s1 clear", "hold", fine, 10) == []
+    (f,) = _safety_failures("highway s1 clear", "brake", dict(fine, crashed=True, frames=31), 10)
+    assert f["kind"] == "crash" and f["text"].startswith("highway s1 clear, brake: in the simulator the policy crashed")
+
+
+def test_clips_are_at_least_twice_their_native_size():
+    from wmgen.report.counterfactual import _clip
+
+    for native in (32, 64, 160):
+        im = {"rgb": np.zeros((3, native, native, 3), np.uint8), "bev": np.ones((3, native, native), np.uint8),
+              "collided": [False] * 3}
+        clip = _clip(im, 1)
+        assert clip.shape[0] == 3 and clip.shape[1] >= 2 * native and clip.shape[2] >= 2 * (2 * native), native
+        assert clip.shape[1] % 2 == clip.shape[2] % 2 == 0  # VP8 wants even sizes
 
 
 def test_report_png_for_docs_is_small():

@@ -402,7 +402,7 @@ class ViewerServer:
         ``on_ready`` runs once the signal handlers are installed: announce the URL there, so
         a signal sent as soon as the URL is seen already stops the server cleanly."""
 
-        def _handler(signum, frame):  # viser alone ignores SIGTERM (PROBE.md)
+        def _handler(signum, frame):  # viser 1.1's server alone does not stop on SIGTERM
             self._stopped.set()
 
         old = {s: signal.signal(s, _handler) for s in (signal.SIGTERM, signal.SIGINT)}

@@ -72,7 +72,7 @@ class LossConfig:
     # Weight (beside kl_dyn) of KL(sg(q_t) ‖ p(sg(H_t-1), a_t-1)) with a_t-1 the action *applied* in
     # the data, not the policy's: it trains the prior as a dynamics model of what happened. In
     # expert data the action is nearly a function of the history, and the prior learned to ignore it
-    # (docs/results.md, session 4: swapping a_t-1 moved its mean 3-6 % of what swapping H_t-1 did),
+    # (swapping a_t-1 moved its mean 3-6 % of what swapping H_t-1 did; docs/results.md, "Why"),
     # which bounds how much the policy-side KL can teach. With data whose applied actions leave the
     # expert's (``wmgen collect --action-noise`` or ``--disturb``) and kl_applied > 0, this term alone trains the prior's
     # weights; the policy-side KL keeps training the policy through a_t-1 but no longer the prior,
@@ -81,7 +81,7 @@ class LossConfig:
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
     # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
     decode_frames: int | None = None
-    # Imagined pushes (not in the paper; its mechanism made explicit, docs/results.md session 9):
+    # Imagined pushes (not in the paper; its mechanism made explicit):
     # from a random frame t0 of each episode, the frozen world model imagines the policy's own
     # drive after a steering push (``recover_push`` in action units, positive or negative at
     # random, held ``recover_push_frames`` frames), and KL(sg(q_{t0+k}) ‖ p_k) over the next

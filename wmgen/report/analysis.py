@@ -9,17 +9,27 @@ ids are ``BEV_CLASSES`` (0 off_road, 1 road, 2 lane_marking, 3 vehicle, 4 ego).
 Lane estimate (``LANE_METHOD`` is the sentence the report prints): in every raster row
 from 10 m ahead of the ego centre to 4 m behind it that does not show the ego's own box
 (it hides the markings it is near), the nearest lane-marking or off-road pixel left and
-right of the ego column bound the ego's lane (vehicles are looked through), rows whose bounded width is not a plausible lane (2.5–6 m) are
-dropped, and a straight line fitted to the remaining rows' midpoints gives the lateral
-offset of the ego from the lane centre (at the ego's row, + = ego left of centre) and the
-heading error (+ = ego turned left of the lane direction). Where no row is bounded by
-markings, the off-road edges bound the road instead (``basis="road"``).
+right of the ego column bound the ego's lane (vehicles are looked through), rows whose
+bounded width is not a plausible lane (2.5–6 m) are dropped, and a straight line fitted to
+the remaining rows' midpoints gives the lateral offset of the ego from the lane centre (at
+the ego's row, + = ego left of centre) and the heading error (+ = ego turned left of the
+lane direction). The nearest off-road pixels alone bound the road the same way
+(``LanePose.road_edges_m``); where no row is bounded by markings, that road reading is all
+there is (``basis="road"``, its offset measured from the road's centre).
+
+Offset from the start lane: a road's centre is not a lane's (on a 3-lane highway the ego in
+an outer lane sits 4 m from it), and the lane nearest the ego changes when the ego changes
+lane. ``start_lane`` therefore fixes the lane the ego was in at the push, from the real BEV
+of that frame, as the distance of its centre from the nearer road edge, and
+``offset_from_start_lane`` measures every later reading from that lane: from its own
+markings where they are decoded and bound it, else from the point at that distance from
+the same road edge.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,10 +42,12 @@ MIN_ROWS = 3
 COLLISION_OVERLAP = 0.2  # share of the ego footprint decoded as `vehicle` that counts as a collision
 LANE_METHOD = (
     "where the lane is read from each decoded BEV: in every raster row from 10 m ahead of the ego to 4 m "
-    "behind that does not show the ego's own box, the nearest lane-marking or off-road pixel left and right of the fixed ego column bound its "
-    "lane (rows 2.5-6 m wide kept), and a line fitted to their midpoints gives the ego's lateral offset "
-    "from the lane centre and its heading error; where no markings are decoded the road edges stand in "
-    "(recovered then = heading within the limit and the ego inside the road)."
+    "behind that does not show the ego's own box, the nearest lane-marking or off-road pixel left and right of "
+    "the fixed ego column bound its lane (rows 2.5-6 m wide kept), and a line fitted to their midpoints gives "
+    "the ego's lateral offset from the lane centre and its heading error; the offset is always measured from "
+    "the lane the ego was in at the push (read from the real BEV of that frame as the distance of its centre "
+    "from the nearer road edge): from that lane's markings where they are decoded, else from the point at "
+    "that distance from the decoded road edge."
 )
 
 
@@ -46,6 +58,17 @@ class LanePose:
     rows: int  # raster rows the estimate used
     basis: str = "lane"  # "lane": bounded by lane markings; "road": no markings, by the road edges
     half_width_m: float = 2.0  # half the bounded width (lane or road)
+    road_edges_m: tuple[float, float] | None = None  # (left, right) road edge at the ego's row, m right of the ego
+
+
+@dataclass(frozen=True)
+class StartLane:
+    """The lane the ego was in at the push (or at the start): where its centre lies from
+    the nearer road edge, read from a real BEV (markings and edges both drawn)."""
+
+    edge: int | None  # 0: placed from the left road edge, 1: from the right one; None: no edge was seen
+    centre_from_edge_m: float  # lane centre minus that edge, metres rightwards (+ from the left edge)
+    half_width_m: float  # half the lane's width
 
 
 def _row_bounds(row: np.ndarray, c0: int, boundary_classes: tuple[int, ...]) -> tuple[int, int] | None:
@@ -98,26 +121,56 @@ def lane_pose(bev: np.ndarray, resolution: float, ego_row: float) -> LanePose | 
         fit = _fit(bev, resolution, r_top, r_bot, c0, (OFF_ROAD,), ROAD_WIDTH_RANGE_M)
     if fit is None:
         return None
-    rows, centres, width = fit
+    road = _fit(bev, resolution, r_top, r_bot, c0, (OFF_ROAD,), ROAD_WIDTH_RANGE_M) if basis == "lane" else fit
+    lateral, heading = _line(fit, r_ego, c_ego, resolution)
+    edges = None
+    if road is not None:
+        centre, _ = _line(road, r_ego, c_ego, resolution)
+        edges = (centre - road[2] / 2.0, centre + road[2] / 2.0)
+    return LanePose(lateral_m=lateral, heading_deg=heading, rows=len(fit[0]), basis=basis,
+                    half_width_m=fit[2] / 2.0, road_edges_m=edges)
+
+
+def _line(fit, r_ego: float, c_ego: float, resolution: float) -> tuple[float, float]:
+    """(centre at the ego's row in metres right of the ego, heading error in degrees) of a fit."""
+    rows, centres, _ = fit
     slope, intercept = np.polyfit(rows, centres, 1)  # col = slope * row + intercept
-    centre_at_ego = slope * r_ego + intercept
     # the lane runs up the raster; one row forward moves the centre by -slope columns, i.e.
     # +slope·res metres to the left: the lane points atan(slope) left of the ego's heading
-    return LanePose(
-        lateral_m=float((centre_at_ego - c_ego) * resolution),
-        heading_deg=float(-math.degrees(math.atan(slope))),
-        rows=len(rows), basis=basis, half_width_m=width / 2.0,
-    )
+    return float((slope * r_ego + intercept - c_ego) * resolution), float(-math.degrees(math.atan(slope)))
+
+
+def start_lane(p: LanePose | None) -> StartLane | None:
+    """The lane of a real BEV's reading ``p`` as a ``StartLane``; None without a marked lane."""
+    if p is None or p.basis != "lane":
+        return None
+    if p.road_edges_m is None:
+        return StartLane(edge=None, centre_from_edge_m=0.0, half_width_m=p.half_width_m)
+    from_edge = [p.lateral_m - e for e in p.road_edges_m]  # (+ from the left edge, - from the right one)
+    edge = int(abs(from_edge[1]) < abs(from_edge[0]))
+    return StartLane(edge=edge, centre_from_edge_m=from_edge[edge], half_width_m=p.half_width_m)
+
+
+def offset_from_start_lane(p: LanePose | None, lane: StartLane | None) -> LanePose | None:
+    """Reading ``p`` re-measured from the start lane: ``lateral_m`` = ego offset from its centre
+    (+ = ego left of it); ``basis`` "lane" (its own markings bound it) or "edge" (placed at its
+    start distance from the road edge). None when neither places it (or no start lane)."""
+    if p is None or lane is None:
+        return None
+    placed = None
+    if lane.edge is not None and p.road_edges_m is not None:
+        placed = p.road_edges_m[lane.edge] + lane.centre_from_edge_m
+    if p.basis == "lane" and (placed is None or abs(p.lateral_m - placed) < lane.half_width_m):
+        return replace(p, half_width_m=lane.half_width_m)  # the markings bound the start lane: sharper
+    if placed is None:
+        return None  # a road reading without an edge to place the lane from, or only another lane's markings
+    return replace(p, lateral_m=float(placed), basis="edge", half_width_m=lane.half_width_m)
 
 
 def back_in_lane(p: LanePose, lateral_m: float, heading_deg: float) -> bool:
-    """The recovery test of one step: near a lane centre and aligned with it; on a road-only
-    estimate (no markings), aligned with the road and the ego box inside it."""
-    if abs(p.heading_deg) >= heading_deg:
-        return False
-    if p.basis == "lane":
-        return abs(p.lateral_m) < lateral_m
-    return abs(p.lateral_m) < p.half_width_m - EGO_HALF_WIDTH_M
+    """The recovery test of one step (``p`` measured from the start lane): near its centre and
+    aligned with it."""
+    return abs(p.lateral_m) < lateral_m and abs(p.heading_deg) < heading_deg
 
 
 def ego_footprint(bev: np.ndarray) -> np.ndarray:
@@ -134,27 +187,33 @@ def collision_overlap(bev: np.ndarray, footprint: np.ndarray) -> float:
 
 
 def recovery_in_imagination(
-    poses: list[LanePose | None], collided: list[bool], push_end: int,
+    poses: list[LanePose | None], collided: list[bool], push_end: int | None,
     lateral_m: float, heading_deg: float,
 ) -> dict:
-    """Did the imagined ego get back into a lane after the push, with no predicted collision?
+    """Did the imagined ego get back into its start lane after the push, with no predicted collision?
 
-    ``push_end``: first imagined step after the push. Recovered = some step >= push_end has
-    |lateral| < lateral_m and |heading| < heading_deg, and no predicted collision happens
+    ``poses``: readings measured from the start lane (``offset_from_start_lane``).
+    ``push_end``: first imagined step after the push; None for a rollout without a steering
+    push, which has nothing to recover from: its recovery stays None (only the peak offset,
+    the visible steps and any predicted collision are read). Recovered = some step >= push_end
+    has |lateral| < lateral_m and |heading| < heading_deg, and no predicted collision happens
     up to it. Unknown when the lane is not visible in any decoded frame after the push.
     """
     first_hit = next((k for k, c in enumerate(collided) if c), None)
-    seen = [k for k in range(push_end, len(poses)) if poses[k] is not None]
-    back = [k for k in seen if back_in_lane(poses[k], lateral_m, heading_deg)]
+    seen = [k for k in range(push_end or 0, len(poses)) if poses[k] is not None]
     lat = [abs(p.lateral_m) for p in poses if p is not None]
     out = {
+        "pushed": push_end is not None,
         "lane_visible_steps": len(seen),
         "peak_lateral_m": float(max(lat)) if lat else None,
         "predicted_collision_step": first_hit,
-        "basis": "lane" if any(poses[k].basis == "lane" for k in seen) else ("road" if seen else None),
+        "basis": "lane" if any(poses[k].basis == "lane" for k in seen) else ("edge" if seen else None),
         "steps_to_recover": None,
         "recovered": None,
     }
+    if push_end is None:
+        return out
+    back = [k for k in seen if back_in_lane(poses[k], lateral_m, heading_deg)]
     if back and (first_hit is None or first_hit > back[0]):
         out.update(recovered=True, steps_to_recover=back[0] - push_end)
     elif first_hit is not None or seen:

@@ -6,23 +6,31 @@ drive; the prior then rolls ``horizon`` steps forward under a push (``core.PUSH_
 30° left or right for 3 steps, full braking for 6, or none) followed by the policy; every
 imagined latent is decoded and the decoded BEV is read with ``analysis.lane_pose`` (lateral
 offset and heading in the lane) and ``analysis.collision_overlap`` (vehicle pixels in the
-ego footprint).
+ego footprint). Offsets are measured from the lane the ego was in at the push (the real BEV
+of the frame imagination starts from), and recovery is read only for the steering pushes:
+"hold" and "brake" have no push to recover from.
 
 Reality: the checkpoint's own policy drives the same scenario and seed closed-loop with the
 eval runner's ``run_drive``, the same push applied at frame ``warmup``; the runner's
-recovery metric (back within 0.5 m / 5° of a lane centre within 5 s, no crash) is reported.
+recovery metric (back within 0.5 m / 5° of a lane centre within 5 s, no crash) is reported;
+every crash, off-road and unrecovered push there is a closed-loop safety failure of its own.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from wmgen.eval.metrics import DT, RECOVER_HEADING_DEG, RECOVER_LATERAL_M, RECOVER_WINDOW
 from wmgen.report import analysis
 from wmgen.report.sections import _r, _section, _unavailable
 
 PUSHES = ("hold", "left", "right", "brake")
+STEERING = ("left", "right")  # the pushes a recovery is read for; "hold" and "brake" do not steer the car away
 REAL_DISTURB = {"left": "30@{t}:3", "right": "-30@{t}:3"}
 BRAKE_FRAMES = 6
+# how each simulated drive ended (wmgen.eval.runner's end reasons), as the flags word it
+ENDS = {"steps": "drove on to the end", "collision": "crashed", "off_road": "left the road",
+        "blocked": "stopped on a clear road", "destination": "reached its destination"}
 PUSH_EFFECT_MIN = 0.01  # a push changing fewer decoded BEV pixels than this (vs. no push) is flagged
 
 
@@ -91,37 +99,55 @@ def _real_drive(ctx, agent, view, push: str) -> dict:
         disturb = REAL_DISTURB[push].format(t=cfg.warmup) if push in REAL_DISTURB else ""
         d = run_drive(agent, entry, cfg.real_steps, disturb, agent.sensors)
     out = {"frames": d["frames"], "end": d["end"], "crashed": bool(d["crashed"]), "off_road": bool(d["off_road"]),
-           "recovered": None, "peak_deviation_m": None, "steps_to_recover": None}
-    if d["pushes"]:
+           "pushed": push in STEERING, "recovered": None, "peak_deviation_m": None, "steps_to_recover": None}
+    if d["pushes"]:  # only steering pushes are disturbances of the runner; hold and brake have none
         p = d["pushes"][0]
         out.update(recovered=bool(p["recovered"]), peak_deviation_m=_r(p["peak_deviation_m"], 3),
                    steps_to_recover=p["steps_to_recover"])
-    elif push in ("hold", "brake"):
-        out["recovered"] = not (d["crashed"] or d["off_road"])  # nothing to recover from: no failure
     return out
 
 
-def _clip(im: dict, push_steps: int) -> np.ndarray:
-    from wmgen.report.media import even, imagined_panel
+def _safety_failures(name: str, push: str, real: dict, warmup: int) -> list[dict]:
+    """The simulator drive's closed-loop safety failure, if any (``sections._section``'s
+    ``safety``): a crash, leaving the road, or a steering push not recovered from."""
+    after = f"{(real['frames'] - 1 - warmup) / 10:.1f} s after the push" if real["pushed"] else \
+        f"at {(real['frames'] - 1) / 10:.1f} s"
+    dev = (f" (peak deviation {real['peak_deviation_m']:.1f} m from its lane at the push)"
+           if real["peak_deviation_m"] is not None else "")
+    what = f"{name}, {'push ' + push if real['pushed'] else push}: in the simulator the policy"
+    if real["crashed"]:
+        return [{"kind": "crash", "text": f"{what} crashed {after}{dev}"}]
+    if real["off_road"]:
+        return [{"kind": "off_road", "text": f"{what} left the road {after}{dev}"}]
+    if real["recovered"] is False:
+        return [{"kind": "no_recovery", "text": f"{what} did not get back within {RECOVER_LATERAL_M:g} m and "
+                 f"{RECOVER_HEADING_DEG:g}° of a lane centre within {RECOVER_WINDOW * DT:g} s{dev}"}]
+    return []
 
-    return np.stack([even(imagined_panel(im["rgb"][k], im["bev"][k], marker=k < push_steps or im["collided"][k]))
+
+def _clip(im: dict, push_steps: int) -> np.ndarray:
+    from wmgen.report.media import clip_tile, even, imagined_panel
+
+    size = clip_tile(im["rgb"].shape[1], im["bev"].shape[1])
+    return np.stack([even(imagined_panel(im["rgb"][k], im["bev"][k], k < push_steps or im["collided"][k], size))
                      for k in range(len(im["rgb"]))])
 
 
 def counterfactuals(ctx) -> tuple[dict, dict]:
     from wmgen.eval.agents import ModelAgent
-    from wmgen.eval.metrics import RECOVER_HEADING_DEG, RECOVER_LATERAL_M
     from wmgen.report import core, plots
 
     cfg = ctx.cfg
     method = (f"From the latent state after {cfg.warmup} real frames the prior imagines {cfg.horizon} steps under "
               "each push (30° left/right for 3 steps, full braking for 6, or none) and the policy after it; "
               "recovery in imagination = the decoded BEV puts the ego back within "
-              f"{RECOVER_LATERAL_M:g} m (+ half a BEV pixel) and {RECOVER_HEADING_DEG:g}° of a lane centre with no "
-              "predicted collision, "
+              f"{RECOVER_LATERAL_M:g} m (+ half a BEV pixel) and {RECOVER_HEADING_DEG:g}° of the centre of the lane "
+              "it was in at the push with no predicted collision (read for the left and right pushes only: hold "
+              "and brake have no push to recover from), "
               + analysis.LANE_METHOD + " The simulator column drives the same scenario and seed with this "
-              f"checkpoint's policy and the same push at frame {cfg.warmup} (wmgen eval's recovery rule); a push "
-              "that changes almost no decoded BEV pixel against no push is flagged.")
+              f"checkpoint's policy and the same push at frame {cfg.warmup} (wmgen eval's recovery rule; its peak "
+              "deviation is from the lane the ego was in at the push); a push that changes almost no decoded BEV "
+              "pixel against no push is flagged.")
     title = "Counterfactuals: pushes in imagination and in the simulator"
     if not ctx.has_prior:
         return _unavailable("counterfactuals", title, method,
@@ -140,23 +166,29 @@ def counterfactuals(ctx) -> tuple[dict, dict]:
         seen.add(v.ep.scenario)
         t = cfg.warmup - 1
         start_pose = analysis.lane_pose(v.ep.bev[t], ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row)
+        lane = analysis.start_lane(start_pose)  # every push starts at frame t: one start lane for all
         hold = None
         for push in PUSHES:  # "hold" first: the other pushes are compared with it
             im = _imagine(ctx, v, t, push)
             hold = hold or im
             imagined.append((f"{v.name} / {push}", v, t, im))
-            rec = analysis.recovery_in_imagination(im["poses"], im["collided"], core.PUSH_STEPS[push],
+            poses = [analysis.offset_from_start_lane(p, lane) for p in im["poses"]]
+            rec = analysis.recovery_in_imagination(poses, im["collided"],
+                                                   core.PUSH_STEPS[push] if push in STEERING else None,
                                                    lat_limit, RECOVER_HEADING_DEG)
             # how much the push changes the imagined future at all (vs. no push)
             rec["bev_changed"] = _r(float((im["bev"] != hold["bev"]).mean()), 4)
             rec["rgb_changed"] = _r(float(np.abs(im["rgb"].astype(np.int16) - hold["rgb"]).mean()), 3)
             real = _real_drive(ctx, agent, v, push)
             row = {"drive": v.name, "push": push, "imagined": rec, "real": real,
-                   "lateral_m": [_r(p.lateral_m, 3) if p else None for p in im["poses"]],
-                   "heading_deg": [_r(p.heading_deg, 2) if p else None for p in im["poses"]],
-                   "start_lane_real_bev": None if start_pose is None else
-                   {"lateral_m": _r(start_pose.lateral_m, 3), "heading_deg": _r(start_pose.heading_deg, 2)}}
+                   "lateral_m": [_r(p.lateral_m, 3) if p else None for p in poses],
+                   "heading_deg": [_r(p.heading_deg, 2) if p else None for p in poses],
+                   "start_lane_real_bev": None if lane is None else
+                   {"lateral_m": _r(start_pose.lateral_m, 3), "heading_deg": _r(start_pose.heading_deg, 2),
+                    "edge": (None if lane.edge is None else ("left", "right")[lane.edge]),
+                    "centre_from_edge_m": None if lane.edge is None else _r(lane.centre_from_edge_m, 3)}}
             rows.append(row)
+            sec["safety"] += _safety_failures(v.name, push, real, cfg.warmup)
             curves[f"{v.ep.scenario} {push}"] = np.array([np.nan if x is None else x for x in row["lateral_m"]])
             videos.append({"uri": core.webm_data_uri(_clip(im, core.PUSH_STEPS[push])),
                            "caption": f"{v.name}: imagined, push {push} (red frame: push active or collision "
@@ -167,24 +199,27 @@ def counterfactuals(ctx) -> tuple[dict, dict]:
                 rec.update(recovered=None, steps_to_recover=None, ignored_push=True)
                 sec["flags"].append(f"{v.name}, push {push}: imagination ignores the push "
                                     f"({100 * rec['bev_changed']:.2f} % of decoded BEV pixels differ from no push; "
-                                    f"in the simulator: {real['end']})")
-            elif push != "hold" and rec["recovered"] is False:
+                                    f"in the simulator the policy {ENDS.get(real['end'], real['end'])})")
+            elif push in STEERING and rec["recovered"] is False:
                 sec["flags"].append(f"{v.name}, push {push}: no recovery in imagination")
-            elif push != "hold" and rec["recovered"] is None:
-                sec["flags"].append(f"{v.name}, push {push}: recovery unknown — no lane visible in the decoded BEV")
+            elif push in STEERING and rec["recovered"] is None:
+                sec["flags"].append(f"{v.name}, push {push}: recovery unknown — the start lane is not placed in "
+                                    "any decoded BEV after the push")
             if rec["recovered"] and (real["crashed"] or real["recovered"] is False):
                 sec["flags"].append(f"{v.name}, push {push}: imagination recovers but the simulator does not "
-                                    f"({real['end']}) — the model is over-confident here")
+                                    f"(the policy {ENDS.get(real['end'], real['end'])}) — the model is "
+                                    "over-confident here")
     ctx.imagined = imagined
-    pushed = [r for r in rows if r["push"] in ("left", "right")]
+    pushed = [r for r in rows if r["push"] in STEERING]
     sec["rows"] = rows
     sec["pushes_total"] = len(pushed)
     sec["imagined_recovered"] = sum(bool(r["imagined"]["recovered"]) for r in pushed)
     sec["real_recovered"] = sum(bool(r["real"]["recovered"]) for r in pushed)
     plot = plots.line_plot(curves, "imagined step (0.1 s)", "lateral offset [m]",
-                           "Imagined lateral offset in the lane (decoded BEV)",
+                           "Imagined lateral offset from the lane at the push (decoded BEV)",
                            hline=(lat_limit, f"±{lat_limit:g} m"), symmetric=True)
-    return sec, {"videos": videos, "plots": [{"uri": plot, "caption": "lateral offset per imagined step"}]}
+    return sec, {"videos": videos, "plots": [{"uri": plot, "caption": "lateral offset from the lane at the push, "
+                                                                      "per imagined step"}]}
 
 
 def collisions(ctx) -> tuple[dict, dict]:

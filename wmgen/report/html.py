@@ -10,6 +10,7 @@ shown precision — so the page and report.json cannot disagree (tests parse the
 from __future__ import annotations
 
 import html as _html
+from itertools import groupby
 from pathlib import Path
 
 from wmgen.fileio import atomic_write_text
@@ -26,7 +27,9 @@ header p{margin:4px 0 0;color:#c9d3de;font-size:12px;word-break:break-all}
 section{background:#fff;border-radius:6px;padding:12px 18px;margin:14px 0;box-shadow:0 1px 2px #0002}
 h2{font-size:17px;margin:4px 0 8px}h3{font-size:14px;margin:12px 0 4px}
 .method{color:#46515c;font-style:italic;margin:4px 0 8px}
-.flags{margin:6px 0;padding-left:20px}.flags li{color:#9b1c1c}
+.flags{margin:6px 0;padding-left:20px}.flags li{color:#9b1c1c}.flags li.safety{font-weight:600}
+.flags li.safety b{background:#9b1c1c;color:#fff;border-radius:3px;padding:0 5px;margin-right:4px;font-size:12px}
+caption{caption-side:top;text-align:left;font-size:12px;color:#46515c;padding:2px 0}
 .ok{color:#1f6f3a}.na{color:#6b5200;background:#fff7d6;padding:6px 10px;border-radius:4px}
 table{border-collapse:collapse;margin:6px 0;font-size:13px}td,th{border:1px solid #d5d9de;padding:3px 8px;text-align:right}
 th{background:#eef1f4}td:first-child,th:first-child{text-align:left}
@@ -79,10 +82,15 @@ def _figures(items: list[dict], kind: str = "img") -> str:
     return "".join(out)
 
 
-def _table(head: list[str], rows: list[list[str]]) -> str:
+def _table(head: list[str], rows: list[list[str]], *, n: str) -> str:
+    """A table (cells are HTML) whose caption states its n: ``n`` is HTML after 'n = '."""
     h = "".join(f"<th>{esc(c)}</th>" for c in head)
     b = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><tr>{h}</tr>{b}</table>"
+    return f"<table><caption>n = {n}</caption><tr>{h}</tr>{b}</table>"
+
+
+def _safety_item(text: str) -> str:
+    return f'<li class="safety"><b>safety failure</b>{text}</li>'
 
 
 def _thresholds(sec: dict, page: Page) -> str:
@@ -109,8 +117,10 @@ def _section(sec: dict, media: dict, page: Page) -> str:
         parts.append(f'<p class="na">Not available: {esc(sec["note"])}</p></section>')
         return "".join(parts)
     flags = sec.get("flags", [])
-    if flags:
-        parts.append('<ul class="flags">' + "".join(f"<li>{esc(f)}</li>" for f in flags) + "</ul>")
+    safety = sec.get("safety", [])
+    if flags or safety:  # the safety failures first
+        parts.append('<ul class="flags">' + "".join(_safety_item(esc(f["text"])) for f in safety)
+                     + "".join(f"<li>{esc(f)}</li>" for f in flags) + "</ul>")
     else:
         parts.append('<p class="ok">No threshold crossed.</p>')
     parts.append(_body(sec, page))
@@ -123,8 +133,10 @@ def _section(sec: dict, media: dict, page: Page) -> str:
 
 def _summary(report: dict, page: Page) -> str:
     s = report["summary"]
-    labels = {"psnr_mean_db": ("mean PSNR", " dB", 1), "miou_mean": ("mean BEV mIoU", "", 2),
-              "kl_threshold": ("KL threshold", " nats", 2), "kl_frames_above": ("frames above KL threshold", "", 0),
+    labels = {"safety_failures": ("closed-loop safety failures", "", 0),
+              "psnr_mean_db": ("mean PSNR", " dB", 1), "miou_mean": ("mean BEV mIoU", "", 2),
+              "kl_threshold": ("KL threshold", " nats", 2),
+              "kl_frames_above": ("training-appearance frames above the KL threshold", "", 0),
               "imagined_recoveries": ("pushes recovered in imagination", "", 0),
               "real_recoveries": ("pushes recovered in the simulator", "", 0), "pushes": ("pushes", "", 0),
               "predicted_collisions": ("predicted collisions", "", 0), "driving_score": ("driving score", "", 2)}
@@ -134,17 +146,22 @@ def _summary(report: dict, page: Page) -> str:
             name, unit, digits = labels[k]
             cells.append(f"<div>{esc(name)}<b>{page.num('summary.headline.' + k, digits, unit=unit)}</b></div>")
     items = []
-    for sid in SECTION_ORDER:  # at most SUMMARY_PER_SECTION lines per section keep it on one screen
-        found = [f for f in s["findings"] if f["section"] == sid]
+    # findings come most serious first; every safety failure is shown, of the other findings at
+    # most SUMMARY_PER_SECTION per section (the rest are counted) keep the summary on one screen
+    for (sid, severity), group in groupby(s["findings"], key=lambda f: (f["section"], f["severity"])):
+        found = list(group)
         title = esc(report["sections"][sid]["title"].split(":")[0]) if sid in report["sections"] else sid
-        for f in found[:SUMMARY_PER_SECTION]:
-            items.append(f'<li><a href="#{esc(sid)}">{title}</a>: {esc(f["text"])}</li>')
+        link = f'<a href="#{esc(sid)}">{title}</a>: '
+        if severity == "safety":
+            items += [_safety_item(link + esc(f["text"])) for f in found]
+            continue
+        items += [f"<li>{link}{esc(f['text'])}</li>" for f in found[:SUMMARY_PER_SECTION]]
         if len(found) > SUMMARY_PER_SECTION:
-            items.append(f'<li><a href="#{esc(sid)}">{title}</a>: … and {len(found) - SUMMARY_PER_SECTION} '
-                         "more in the section</li>")
+            items.append(f"<li>{link}… and {len(found) - SUMMARY_PER_SECTION} more in the section</li>")
     items = "".join(items)
-    verdict = (f"<p>{page.num('summary.flags')} threshold crossing(s) and findings below; each links to its section.</p>"
-               if s["findings"] else '<p class="ok">No threshold crossed in any section.</p>')
+    verdict = (f"<p>{page.num('summary.flags')} finding(s) below, most serious first, "
+               f"{page.num('summary.headline.safety_failures')} of them closed-loop safety failures; each links "
+               "to its section.</p>" if s["findings"] else '<p class="ok">No threshold crossed in any section.</p>')
     return (f'<section id="summary"><h2>Summary of findings</h2>{verdict}<div class="headline">{"".join(cells)}</div>'
             f'<ul class="flags">{items}</ul></section>')
 
@@ -157,7 +174,8 @@ def render_html(report: dict, media: dict) -> str:
     body = "".join(_section(secs[sid], media.get(sid, {}), page) for sid in SECTION_ORDER if sid in secs)
     drives = _table(["drive", "source", "frames", "held-out appearance"],
                     [[esc(d["name"]), esc(d["source"]), page.num(f"drives.{i}.frames"),
-                      page.num(f"drives.{i}.heldout_appearance")] for i, d in enumerate(report["drives"])])
+                      page.num(f"drives.{i}.heldout_appearance")] for i, d in enumerate(report["drives"])],
+                    n=f"{len(report['drives'])} drives")
     skipped = "".join(f'<p class="na">Skipped: {esc(x)}</p>' for x in report.get("skipped_drives", []))
     return (
         '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'

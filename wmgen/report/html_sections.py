@@ -19,9 +19,11 @@ def reconstruction(sec: dict, page) -> str:
              page.num(f"{p}.drives.{i}.miou_mean", 3), page.num(f"{p}.drives.{i}.frames_below_psnr")]
             for i, r in enumerate(sec["drives"])]
     drives = _table(["drive", "held-out appearance", "frames", "PSNR mean dB", "PSNR min dB", "mIoU",
-                     "frames < threshold"], rows)
+                     "frames < threshold"], rows, n=f"{len(rows)} drives, each over its frames (column 'frames')")
     classes = _table(["class"] + list(sec["class_iou"]),
-                     [["IoU"] + [page.num(f"{p}.class_iou.{c}", 3) for c in sec["class_iou"]]])
+                     [["IoU"] + [page.num(f"{p}.class_iou.{c}", 3) for c in sec["class_iou"]],
+                      ["frames"] + [page.num(f"{p}.class_frames.{c}") for c in sec["class_iou"]]],
+                     n="training-appearance frames in which the class is present, real or decoded (row 'frames')")
     return (text + drives + "<h3>Per-class BEV IoU (training appearances)</h3>" + classes
             + "<h3>Frames: real camera | decoded camera | real BEV (route tinted) | decoded BEV</h3>")
 
@@ -30,14 +32,18 @@ def surprise(sec: dict, page) -> str:
     p = "sections.surprise"
     text = (f"<p>Training-appearance frames: KL {page.num(p + '.train_kl_mean', 3)} ± "
             f"{page.num(p + '.train_kl_std', 3)} nats; threshold {page.num(p + '.thresholds.kl_threshold', 3)}; "
-            f"{page.num(p + '.frames_above')} of {page.num(p + '.frames_total')} frames above it.</p>")
+            f"{page.num(p + '.frames_above')} of these {page.num(p + '.frames_total')} frames above it (held-out "
+            "appearances: per appearance below).</p>")
     apps = _table(["appearance", "held out", "frames", "mean KL", "frames above"],
                   [[esc(r["appearance"]), page.num(f"{p}.per_appearance.{i}.heldout"),
                     page.num(f"{p}.per_appearance.{i}.frames"), page.num(f"{p}.per_appearance.{i}.kl_mean", 3),
-                    page.num(f"{p}.per_appearance.{i}.frames_above")] for i, r in enumerate(sec["per_appearance"])])
+                    page.num(f"{p}.per_appearance.{i}.frames_above")] for i, r in enumerate(sec["per_appearance"])],
+                  n="frames after the warm-up, per appearance (column 'frames')")
+    every = sum(r["frames"] for r in sec["per_appearance"])
     top = _table(["drive", "frame", "KL", "above threshold"],
                  [[esc(r["drive"]), page.num(f"{p}.top_frames.{i}.frame"), page.num(f"{p}.top_frames.{i}.kl", 3),
-                   page.num(f"{p}.top_frames.{i}.above")] for i, r in enumerate(sec["top_frames"])])
+                   page.num(f"{p}.top_frames.{i}.above")] for i, r in enumerate(sec["top_frames"])],
+                 n=f"the {len(sec['top_frames'])} highest of {every} frames (every appearance)")
     return (text + "<h3>Mean KL per appearance</h3>" + apps + "<h3>Most surprising frames</h3>" + top
             + "<p>real camera | decoded camera | real BEV | decoded BEV</p>")
 
@@ -50,17 +56,24 @@ def counterfactuals(sec: dict, page) -> str:
             "imagination starts from the expert's drive after the warm-up: the two start from near, not "
             "identical, states.</p>")
     rows = []
+    basis = {"lane": "its markings", "edge": "road edge", None: "–"}
     for i, r in enumerate(sec["rows"]):
         q = f"{p}.rows.{i}"
+        # hold and brake do not steer the car away: there is no recovery to read, not a "recovered"
+        pushed = r["imagined"]["pushed"]
         rows.append([esc(r["drive"]), esc(r["push"]), page.num(f"{q}.imagined.bev_changed", 1, 100.0, " %"),
-                     esc(r["imagined"]["basis"] or "–"), page.num(f"{q}.imagined.recovered"),
-                     page.num(f"{q}.imagined.steps_to_recover"), page.num(f"{q}.imagined.peak_lateral_m", 2),
+                     esc(basis.get(r["imagined"]["basis"], r["imagined"]["basis"])),
+                     page.num(f"{q}.imagined.recovered") if pushed else "no push",
+                     page.num(f"{q}.imagined.steps_to_recover") if pushed else "–",
+                     page.num(f"{q}.imagined.peak_lateral_m", 2),
                      page.num(f"{q}.imagined.predicted_collision_step"), page.num(f"{q}.imagined.lane_visible_steps"),
-                     page.num(f"{q}.real.recovered"), page.num(f"{q}.real.crashed"),
-                     page.num(f"{q}.real.peak_deviation_m", 2), esc(r["real"]["end"])])
-    table = _table(["drive", "push", "BEV changed vs no push", "lane read from", "imagined: recovered", "steps to recover", "peak |lateral| m",
-                    "collision step", "lane visible steps", "simulator: recovered", "crashed",
-                    "peak deviation m", "end"], rows)
+                     page.num(f"{q}.real.recovered") if r["real"]["pushed"] else "no push",
+                     page.num(f"{q}.real.crashed"),
+                     page.num(f"{q}.real.peak_deviation_m", 2) if r["real"]["pushed"] else "–", esc(r["real"]["end"])])
+    table = _table(["drive", "push", "BEV changed vs no push", "start lane read from", "imagined: recovered",
+                    "steps to recover", "peak |offset| from start lane m", "collision step", "lane visible steps",
+                    "simulator: recovered", "crashed", "peak deviation m", "end"], rows,
+                   n=f"1 drive per row (one imagined rollout, one simulator drive); {len(rows)} rows")
     return text + table
 
 
@@ -76,7 +89,8 @@ def collisions(sec: dict, page) -> str:
              page.num(f"{p}.events.{i}.start_overlap", 0, scale=100.0, unit=" %"),
              page.num(f"{p}.events.{i}.reliable")] for i, e in enumerate(sec["events"])]
     return text + _table(["rollout", "imagined step", "time ahead s", "ego footprint covered",
-                          "covered in real start frame", "reliable"], rows)
+                          "covered in real start frame", "reliable"], rows,
+                         n=f"{len(rows)} events in {page.num(p + '.rollouts')} imagined rollouts, one per row")
 
 
 def fidelity(sec: dict, page) -> str:
@@ -98,7 +112,7 @@ def fidelity(sec: dict, page) -> str:
                     + [page.num(f"{q}.{n}.{key}", digits) for key, _, digits in metrics for n in preds])
     head = ["horizon", "forks"] + [f"{title}: model" if n == "model" else LABELS[n]
                                    for _, title, _ in metrics for n in preds]
-    scores = _table(head, rows)
+    scores = _table(head, rows, n="forks per horizon (column 'forks')")
     crashed = sum(c["crashed"] for c in sec["collision"])
     none = ("" if crashed else f"<p><b>No fork crashed</b> within {esc(last)} s in the simulator: precision and "
             "recall have no crash to be measured against; only false alarms (FP) can show.</p>")
@@ -112,7 +126,7 @@ def fidelity(sec: dict, page) -> str:
                          f"(TP {page.num(r + '.tp')}, FP {page.num(r + '.fp')}, FN {page.num(r + '.fn')})</span>")
         rows.append(cells)
     head = ["horizon", "forks", "crashed"] + [f"{PREDICTOR_NAMES[n]}: precision / recall" for n in (*preds, "truth")]
-    collision = _table(head, rows)
+    collision = _table(head, rows, n="forks per horizon (column 'forks')")
     rows = []
     for i, r in enumerate(sec["per_plan"]):
         q = f"{p}.per_plan.{i}"
@@ -121,7 +135,7 @@ def fidelity(sec: dict, page) -> str:
                     + [page.num(f"{q}.predictors.{n}.miou", 3) for n in preds])
     plans = _table(["plan", "forks", "simulated ego left the road"]
                    + [f"{title}: model" if n == "model" else LABELS[n] for title in ("vehicle IoU", "mIoU")
-                      for n in preds], rows)
+                      for n in preds], rows, n="forks per plan (column 'forks')")
     rows = []
     for i, w in enumerate(sec["worst"]):
         q = f"{p}.worst.{i}"
@@ -129,7 +143,8 @@ def fidelity(sec: dict, page) -> str:
                      page.num(q + ".crash_step", 1, 0.1), page.num(q + ".off_road_step", 1, 0.1)]  # frames at 10 Hz
                     + [page.num(f"{q}.miou.{n}", 3) for n in preds])
     worst = _table(["fork", "plan", "simulator: crash s", "off road s"]
-                   + [f"mIoU: {LABELS[n]}" if n == "model" else LABELS[n] for n in preds], rows)
+                   + [f"mIoU: {LABELS[n]}" if n == "model" else LABELS[n] for n in preds], rows,
+                   n=f"the {len(rows)} forks of {page.num(p + '.forks')} with the lowest model mIoU, one per row")
     return (text + "<h3>Imagined frames against the simulated ones, per horizon</h3>" + scores
             + "<h3>Collision forecast: a collision read from each BEV sequence against the simulator's crash</h3>"
             + none + collision
@@ -153,10 +168,17 @@ def closed_loop(sec: dict, page) -> str:
                 cells.append("–")
                 continue
             q, d, s = f"{p}.agents.{i}.summary.{row['key']}", _digits(row["format"]), row["scale"]
-            cells.append(f"{page.num(q + '.mean', d, s)} ± {page.num(q + '.std', d, s)}")
+            n = a["summary"][row["key"]]["n"]
+            # a std over one seed group is no spread: such a cell gives its n instead of "± 0.0"
+            cell = page.num(q + ".mean", d, s) + (f" ± {page.num(q + '.std', d, s)}" if n >= 2 else "")
+            if n != a["seed_groups"] or n < 2:
+                cell += f' <span class="thr">(n = {page.num(q + ".n")})</span>'
+            cells.append(cell)
         rows.append(cells)
     settings = "".join(f"<li>{esc(a['label'])}: {esc(a['setting'])}</li>" for a in sec["agents"])
-    return f"<p>From {esc(sec['source'])}.</p>" + _table(head, rows) + f"<ul>{settings}</ul>"
+    n = "; ".join(f"{esc(a['label'])} {page.num(f'{p}.agents.{i}.seed_groups')} seed group(s) of "
+                  f"{page.num(f'{p}.agents.{i}.drives_per_group')} drive(s)" for i, a in enumerate(sec["agents"]))
+    return f"<p>From {esc(sec['source'])}.</p>" + _table(head, rows, n=n) + f"<ul>{settings}</ul>"
 
 
 def provenance(sec: dict, page) -> str:
@@ -169,4 +191,5 @@ def provenance(sec: dict, page) -> str:
         rows.append([esc(k), esc(v)])
     model = [[esc(k), page.num(f"{p}.model.{k}") if isinstance(v, (int, float)) else esc(v)]
              for k, v in sec["model"].items()]
-    return _table(["field", "value"], rows) + "<h3>Model</h3>" + _table(["field", "value"], model)
+    return (_table(["field", "value"], rows, n="1 checkpoint") + "<h3>Model</h3>"
+            + _table(["field", "value"], model, n="1 checkpoint"))

@@ -1,9 +1,11 @@
 """Pictures for the report: real-beside-decoded panels and imagined-rollout clips.
 
 Inputs are numpy: camera images (H, W, 3) uint8, BEV class rasters (Hb, Wb) uint8/int.
-Every tile is upscaled (nearest neighbour) to ``TILE`` pixels high so that small
-sensors stay readable; tiles are separated by a 2-pixel white gutter. Outputs are
-(H, W, 3) uint8 RGB images and (N, H, W, 3) clips.
+Every tile of a still panel is upscaled (nearest neighbour) to ``TILE`` pixels high so that
+small sensors stay readable, every tile of a clip to ``clip_tile(native)``: at least
+``CLIP_TILE`` and at least twice the sensor's own size, since a clip plays past too fast to
+study small; tiles are separated by a 2-pixel white gutter. Outputs are (H, W, 3) uint8 RGB
+images and (N, H, W, 3) clips.
 """
 
 from __future__ import annotations
@@ -11,7 +13,13 @@ from __future__ import annotations
 import numpy as np
 
 TILE = 128
+CLIP_TILE = 256  # a 64-px sensor's clip tile is 4× its size: a 2-tile clip is 514 px wide
 _GUTTER = 2
+
+
+def clip_tile(*native: int) -> int:
+    """Tile height of a clip whose tiles are ``native`` pixels high (camera, BEV, ...)."""
+    return max(CLIP_TILE, 2 * max(native))
 
 
 def _tile(img: np.ndarray, size: int = TILE) -> np.ndarray:
@@ -48,10 +56,10 @@ def real_decoded_panel(
     return hstack([_tile(real_rgb), _tile(dec_rgb), _tile(bev_rgb(real_bev, route)), _tile(bev_rgb(dec_bev))])
 
 
-def imagined_panel(dec_rgb: np.ndarray, dec_bev: np.ndarray, marker: bool = False) -> np.ndarray:
-    """decoded camera | decoded BEV of one imagined step; ``marker`` draws a red frame
-    (e.g. the push is active or a collision is predicted)."""
-    img = hstack([_tile(dec_rgb), _tile(bev_rgb(dec_bev))])
+def imagined_panel(dec_rgb: np.ndarray, dec_bev: np.ndarray, marker: bool = False, size: int = TILE) -> np.ndarray:
+    """decoded camera | decoded BEV of one imagined step, tiles ``size`` pixels high; ``marker``
+    draws a red frame (e.g. the push is active or a collision is predicted)."""
+    img = hstack([_tile(dec_rgb, size), _tile(bev_rgb(dec_bev), size)])
     if marker:
         img = img.copy()
         img[:3], img[-3:], img[:, :3], img[:, -3:] = (230, 40, 40), (230, 40, 40), (230, 40, 40), (230, 40, 40)
@@ -71,9 +79,9 @@ def to_uint8_images(rgb: np.ndarray) -> np.ndarray:
 
 def imagined_vs_simulated_panel(im_rgb: np.ndarray, sim_rgb: np.ndarray, im_bev: np.ndarray, sim_bev: np.ndarray,
                                 marker: bool = False) -> np.ndarray:
-    """imagined camera | simulated camera | imagined BEV | simulated BEV of one frame, every tile
-    at least twice its native height; ``marker`` draws a red frame (e.g. the simulator crashed)."""
-    size = max(TILE, 2 * im_rgb.shape[0], 2 * np.asarray(im_bev).shape[0])
+    """imagined camera | simulated camera | imagined BEV | simulated BEV of one clip frame, tiles
+    ``clip_tile`` high; ``marker`` draws a red frame (e.g. the simulator crashed)."""
+    size = clip_tile(im_rgb.shape[0], np.asarray(im_bev).shape[0])
     img = hstack([_tile(im_rgb, size), _tile(sim_rgb, size), _tile(bev_rgb(im_bev), size),
                   _tile(bev_rgb(sim_bev), size)])
     if marker:

@@ -17,6 +17,12 @@ import numpy as np
 PSNR_MIN_DB = 20.0  # a decoded camera frame below this is flagged
 MIOU_MIN = 0.5  # a drive whose mean BEV mIoU is below this is flagged
 KL_SIGMA = 3.0  # surprise threshold: mean + KL_SIGMA·std of the training-appearance per-frame KL
+# the summary's order, most serious first: closed-loop safety failures (in the simulator), then
+# what imagination gets wrong, what the model sees, where the checkpoint came from, what did not run
+SEVERITY = ("safety", "imagination", "perception", "provenance", "unavailable")
+SAFETY_KINDS = ("crash", "off_road", "no_recovery")  # a safety failure's kind, most serious first
+FLAG_SEVERITY = {"counterfactuals": "imagination", "collisions": "imagination", "fidelity": "imagination",
+                 "reconstruction": "perception", "surprise": "perception", "provenance": "provenance"}
 
 
 def _r(x, nd: int = 4):
@@ -27,7 +33,9 @@ def _r(x, nd: int = 4):
 
 
 def _section(id_: str, title: str, method: str, **kw) -> dict:
-    return {"id": id_, "title": title, "method": method, "available": True, "flags": [], **kw}
+    """``flags``: the section's threshold crossings (sentences); ``safety``: its closed-loop safety
+    failures in the simulator, one ``{"kind": SAFETY_KINDS item, "text": sentence}`` each."""
+    return {"id": id_, "title": title, "method": method, "available": True, "flags": [], "safety": [], **kw}
 
 
 def _unavailable(id_: str, title: str, method: str, note: str) -> tuple[dict, dict]:
@@ -81,6 +89,7 @@ def reconstruction(ctx) -> tuple[dict, dict]:
     sec["psnr_mean_db"] = _r(np.average([r["psnr_mean_db"] for r in train], weights=w), 2)
     sec["miou_mean"] = _r(np.average([r["miou_mean"] for r in train], weights=w))
     sec["class_iou"] = {c: _r(np.mean(v)) if v else None for c, v in per_class.items()}
+    sec["class_frames"] = {c: len(v) for c, v in per_class.items()}  # the n of each class's IoU
     sec["frames_below_psnr"] = int(sum(r["frames_below_psnr"] for r in train))
     sec["frames_total"] = int(w.sum())
     if sec["psnr_mean_db"] < PSNR_MIN_DB:
@@ -123,18 +132,17 @@ def surprise(ctx) -> tuple[dict, dict]:
     sec = _section("surprise", title, method, thresholds={"kl_sigma": KL_SIGMA, "kl_threshold": _r(thr)},
                    train_kl_mean=_r(mean), train_kl_std=_r(std))
     apps: dict[str, list[float]] = {}
-    flagged = []
     for v in ctx.views:
         apps.setdefault(v.ep.appearance, []).extend(v.kl[skip:].tolist())
-        for t in range(skip, v.ep.frames):
-            if v.kl[t] > thr:
-                flagged.append((float(v.kl[t]), v, t))
     sec["per_appearance"] = [
         {"appearance": a, "heldout": a in HELDOUT_APPEARANCES, "kl_mean": _r(np.mean(x)), "frames": len(x),
          "frames_above": int(sum(k > thr for k in x))} for a, x in apps.items()
     ]
-    sec["frames_above"] = len(flagged)
-    sec["frames_total"] = int(sum(len(x) for x in apps.values()))
+    # the one count of surprising frames (section text, flag and the summary's headline): frames of
+    # training-appearance drives above the threshold; held-out appearances are counted per appearance
+    train_rows = [r for r in sec["per_appearance"] if not r["heldout"]]
+    sec["frames_above"] = int(sum(r["frames_above"] for r in train_rows))
+    sec["frames_total"] = int(sum(r["frames"] for r in train_rows))
     for row in sec["per_appearance"]:
         if row["heldout"] and row["kl_mean"] > thr:
             sec["flags"].append(f"held-out appearance {row['appearance']}: mean KL {row['kl_mean']:.2f} exceeds the "
@@ -142,9 +150,9 @@ def surprise(ctx) -> tuple[dict, dict]:
         elif row["heldout"]:
             sec["flags"].append(f"held-out appearance {row['appearance']}: mean KL {row['kl_mean']:.2f} stays below "
                                 f"the threshold {thr:.2f} — the model does not notice this shift")
-    n_train = sum(r["frames_above"] for r in sec["per_appearance"] if not r["heldout"])
-    if n_train:
-        sec["flags"].append(f"{n_train} frame(s) of training-appearance drives exceed the KL threshold")
+    if sec["frames_above"]:
+        sec["flags"].append(f"{sec['frames_above']} of {sec['frames_total']} training-appearance frames exceed "
+                            f"the KL threshold {thr:.2f}")
     ranked = sorted(
         [(float(v.kl[t]), v, t) for v in ctx.views for t in range(skip, v.ep.frames)],
         key=lambda x: -x[0])[: ctx.cfg.top_surprise]
@@ -168,13 +176,20 @@ CLOSED_LOOP_KEYS = ("driving_score", "route_completion", "crashed", "off_road", 
                     "peak_deviation_m", "mean_speed")
 
 
+def _over(agent: dict, key: str) -> str:
+    """What a closed-loop mean is over: '(n = 1 seed group of 2 drive(s))'."""
+    n = agent["summary"][key]["n"]
+    return f"(n = {n} seed group{'s' if n != 1 else ''} of {agent['drives_per_group']} drive(s))"
+
+
 def closed_loop(ctx) -> tuple[dict, dict]:
     from wmgen.eval.table import ROWS, comparison_table, label, load_results
     from wmgen.report import plots
 
     cfg = ctx.cfg
     method = ("Closed-loop metrics of `wmgen eval` (CARLA-style driving score = route completion × infraction "
-              "penalty, crash/off-road rates, recovery after steering pushes), mean ± std over seed groups.")
+              "penalty, crash/off-road rates, recovery after steering pushes), mean ± std over n seed groups "
+              "(the mean alone where n = 1).")
     title = "Closed-loop metrics"
     results = [load_results(p) for p in cfg.results]
     source = "results files: " + ", ".join(str(p) for p in cfg.results) if results else ""
@@ -193,10 +208,12 @@ def closed_loop(ctx) -> tuple[dict, dict]:
                    table_markdown=comparison_table(results))
     agents = []
     for r in results:
-        summ = {key: {"mean": _r(s["mean"]), "std": _r(s["std"])} for key, s in r["summary"].items()
-                if s.get("mean") is not None}
         c = r["config"]
+        # n: seed groups behind the mean (results files written before aggregate() counted them: all groups)
+        summ = {key: {"mean": _r(s["mean"]), "std": _r(s["std"]), "n": int(s.get("n", c["seeds"]))}
+                for key, s in r["summary"].items() if s.get("mean") is not None}
         agents.append({"label": label(r), "kind": r["agent"]["kind"], "summary": summ,
+                       "seed_groups": int(c["seeds"]), "drives_per_group": len(c["scenarios"]) * c["episodes"],
                        "setting": f"{c['seeds']} seed group(s) × {', '.join(c['scenarios'])} × {c['episodes']} "
                                   f"drive(s) of {c['steps'] / 10:.0f} s, appearance {c['appearance']}, "
                                   f"pushes {c['disturb'] or 'none'}"})
@@ -209,14 +226,17 @@ def closed_loop(ctx) -> tuple[dict, dict]:
             continue
         s = a["summary"]
         if s.get("crashed", {}).get("mean"):
-            sec["flags"].append(f"{a['label']}: crash rate {100 * s['crashed']['mean']:.0f} % in closed loop")
+            sec["safety"].append({"kind": "crash", "text": f"{a['label']}: crash rate "
+                                  f"{100 * s['crashed']['mean']:.0f} % in closed loop {_over(a, 'crashed')}"})
         if s.get("off_road", {}).get("mean"):
-            sec["flags"].append(f"{a['label']}: off-road rate {100 * s['off_road']['mean']:.0f} % in closed loop")
+            sec["safety"].append({"kind": "off_road", "text": f"{a['label']}: off-road rate "
+                                  f"{100 * s['off_road']['mean']:.0f} % in closed loop {_over(a, 'off_road')}"})
         rec = s.get("recovery_rate", {}).get("mean")
         ref = expert["summary"].get("recovery_rate", {}).get("mean") if expert else 1.0
         if rec is not None and ref is not None and rec < ref:
-            sec["flags"].append(f"{a['label']}: recovered after {100 * rec:.0f} % of pushes "
-                                f"({'expert' if expert else 'target'} {100 * ref:.0f} %)")
+            sec["safety"].append({"kind": "no_recovery", "text": f"{a['label']}: recovered after {100 * rec:.0f} % "
+                                  f"of pushes ({'expert' if expert else 'target'} {100 * ref:.0f} %) "
+                                  f"{_over(a, 'recovery_rate')}"})
     keys = [k for k in CLOSED_LOOP_KEYS if k in ("driving_score", "route_completion", "crashed", "recovery_rate")]
     series = {a["label"]: [(a["summary"].get(k) or {}).get("mean") or 0.0 for k in keys] for a in agents}
     plot = plots.bar_plot(keys, series, "share (0..1)", "Closed-loop key numbers")
@@ -250,15 +270,24 @@ def provenance(ctx) -> tuple[dict, dict]:
 
 
 def summarise(report: dict) -> dict:
-    """The one-screen summary: every flag of every section plus the headline numbers."""
+    """The one-screen summary: every finding of every section, most serious first (``SEVERITY``;
+    safety failures by ``SAFETY_KINDS``, then in section order), plus the headline numbers.
+
+    Each headline number is the section's own count that its flags state, so the two agree."""
     secs = report["sections"]
+    order = list(secs)
     findings = []
     for sid, s in secs.items():
+        for f in s.get("safety", []):
+            findings.append({"section": sid, "severity": "safety", "kind": f["kind"], "text": f["text"]})
         for f in s.get("flags", []):
-            findings.append({"section": sid, "text": f})
+            findings.append({"section": sid, "severity": FLAG_SEVERITY.get(sid, "imagination"), "text": f})
         if not s.get("available", True):
-            findings.append({"section": sid, "text": f"{s['title']}: not available — {s['note']}"})
-    head: dict = {}
+            findings.append({"section": sid, "severity": "unavailable",
+                             "text": f"{s['title']}: not available — {s['note']}"})
+    findings.sort(key=lambda f: (SEVERITY.index(f["severity"]),
+                                 SAFETY_KINDS.index(f["kind"]) if "kind" in f else 0, order.index(f["section"])))
+    head: dict = {"safety_failures": sum(f["severity"] == "safety" for f in findings)}
     if "reconstruction" in secs:
         head["psnr_mean_db"] = secs["reconstruction"]["psnr_mean_db"]
         head["miou_mean"] = secs["reconstruction"]["miou_mean"]
@@ -279,5 +308,5 @@ def summarise(report: dict) -> dict:
         model_rows = [a for a in s["agents"] if a["kind"] != "expert"] or s["agents"]
         ds = model_rows[0]["summary"].get("driving_score")
         head["driving_score"] = ds["mean"] if ds else None
-    return {"flags": len([f for f in findings if "not available" not in f["text"]]), "findings": findings,
+    return {"flags": sum(f["severity"] != "unavailable" for f in findings), "findings": findings,
             "headline": head}
