@@ -240,15 +240,21 @@ async def websocket_latency(server, url: str, steps: int) -> dict:
     step_id, image_id = app.gui_step._impl.uuid, app.gui_camera._impl.uuid
     ms = []
     for k in range(steps + 3):
-        await asyncio.sleep(0.05)
-        client.drain()
-        t0 = time.perf_counter()
-        await client.press(step_id)
-        t1 = await client.wait_update(image_id)
+        t = await _press_to_frame_ms(client, step_id, image_id)
         if k >= 3:
-            ms.append(1000 * (t1 - t0))
+            ms.append(t)
     await client.close()
     return {"decoder": "stylegan", **_stats(ms)}
+
+
+async def _press_to_frame_ms(client, step_id: str, image_id: str) -> float:
+    """One press of "step" → the next camera frame [ms], with the message queue drained first."""
+    await asyncio.sleep(0.05)
+    client.drain()
+    t0 = time.perf_counter()
+    await client.press(step_id)
+    t1 = await client.wait_update(image_id)
+    return 1000 * (t1 - t0)
 
 
 async def truth_websocket_latency(server, url: str, steps: int) -> dict:
@@ -278,13 +284,9 @@ async def truth_websocket_latency(server, url: str, steps: int) -> dict:
                 shown = setting == "on"
                 await client.press(truth_id, shown)
                 await client.wait_update(image_id)
-            await asyncio.sleep(0.05)
-            client.drain()
-            t0 = time.perf_counter()
-            await client.press(step_id)
-            t1 = await client.wait_update(image_id)
+            t = await _press_to_frame_ms(client, step_id, image_id)
             if k >= 3:
-                ms[setting].append(1000 * (t1 - t0))
+                ms[setting].append(t)
     await client.close()
     return {
         "decoder": "stylegan",

@@ -57,12 +57,19 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
                          "write outputs elsewhere")
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: exists; pass --overwrite to replace it, or choose another name")
+    _check_writable(path, folder)
+    return path
+
+
+def _check_writable(path: Path, folder: Path) -> None:
+    """WmgenError unless the nearest existing folder at or above ``folder`` can be written."""
+    from wmgen.errors import WmgenError
+
     existing = folder
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
     if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         raise WmgenError(f"{path}: cannot write into {existing} (not a writable folder)")
-    return path
 
 
 _RUN_MARKS = ("latest.json", "train_config.json")
@@ -175,11 +182,7 @@ def check_output_dir(
                                  "--overwrite replaces only those: choose another --out")
     elif resume and kind == "run":
         raise FileNotFoundError(f"{path}: nothing to resume (the directory does not exist)")
-    existing = path
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        raise WmgenError(f"{path}: cannot write into {existing} (not a writable folder)")
+    _check_writable(path, path)
     return path
 
 
