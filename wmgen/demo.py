@@ -23,6 +23,7 @@ Everything is written under ``out`` (default ``out/demo``); the end prints where
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -199,3 +200,7 @@ def _serve(checkpoint: str, port: int) -> None:
     app = ViewerServer(ViewConfig(checkpoint=checkpoint, port=port))
     url = app.start()
     app.serve_forever(on_ready=lambda: print(f"wmgen viewer: open {url} (Ctrl-C or SIGTERM stops it)", flush=True))
+    if app.workers:  # as `wmgen view`: a worker still inside torch or the simulator could abort
+        sys.stdout.flush()  # Python's finalisation, so the process ends here, its output flushed
+        sys.stderr.flush()
+        os._exit(0)
