@@ -419,7 +419,7 @@ def test_closed_loop_cells_show_spread_only_over_several_seed_groups():
     crash, ttr = [re.sub(r"<[^>]+>", "", r) for r in re.findall(r"<tr><td>.*?</tr>", html)]
     assert "50.0 ± 10.0" in crash and "n =" not in crash  # n = the column's 3 groups, stated in the caption
     assert "1.20 (n = 1)" in ttr and "±" not in ttr
-    assert "<caption>n = A 3 seed group(s) of 2 drive(s)" in re.sub(r"<span[^>]*>|</span>", "", html)
+    assert "<caption>n = seed groups per column: A 3 (2 drive(s) each)" in re.sub(r"<span[^>]*>|</span>", "", html)
 
 
 def _fake_view(name, appearance, heldout, kl):
@@ -472,7 +472,7 @@ def test_findings_are_ordered_by_severity_safety_first():
     s = summarise(report)
     assert [f["text"] for f in s["findings"]] == [
         "crash rate 50 %", "left: left the road", "right: no recovery", "imagination ignores the push",
-        "psnr low", "no git commit", "Fidelity: not available — off"]
+        "psnr low", "no git commit", "not available — off"]
     assert [f["severity"] for f in s["findings"]][:3] == ["safety"] * 3
     assert s["flags"] == 6 and s["headline"]["safety_failures"] == 3
     report["summary"] = s
@@ -491,6 +491,8 @@ def test_safety_failures_of_the_simulator_each_get_a_sentence():
     fine = {"pushed": False, "frames": 60, "crashed": False, "off_road": False, "recovered": None,
             "peak_deviation_m": None}
     assert _safety_failures("highway s1 clear", "hold", fine, 10) == []
+    (f,) = _safety_failures("highway s1 clear", "right", dict(off, frames=6, peak_deviation_m=0.4), 10)
+    assert "left the road at 0.5 s, before the push at 1.0 s" in f["text"]
     (f,) = _safety_failures("highway s1 clear", "brake", dict(fine, crashed=True, frames=31), 10)
     assert f["kind"] == "crash" and f["text"].startswith("highway s1 clear, brake: in the simulator the policy crashed")
 

@@ -37,7 +37,6 @@ OFF_ROAD, ROAD, MARKING, VEHICLE, EGO = range(5)
 AHEAD_M, BEHIND_M = 10.0, 4.0  # the band of rows the lane is estimated from
 LANE_WIDTH_RANGE_M = (2.5, 6.0)  # highway-env lanes are 4 m wide
 ROAD_WIDTH_RANGE_M = (2.5, 30.0)  # the road fallback: one to several lanes
-EGO_HALF_WIDTH_M = 1.0  # highway-env's car is 2 m wide
 MIN_ROWS = 3
 COLLISION_OVERLAP = 0.2  # share of the ego footprint decoded as `vehicle` that counts as a collision
 LANE_METHOD = (
@@ -56,7 +55,8 @@ class LanePose:
     lateral_m: float  # + = ego left of the lane (or road) centre
     heading_deg: float  # + = ego heading turned left of the lane direction
     rows: int  # raster rows the estimate used
-    basis: str = "lane"  # "lane": bounded by lane markings; "road": no markings, by the road edges
+    basis: str = "lane"  # "lane": bounded by lane markings; "road": no markings, by the road edges;
+    # "edge": the start lane placed from a road edge (offset_from_start_lane)
     half_width_m: float = 2.0  # half the bounded width (lane or road)
     road_edges_m: tuple[float, float] | None = None  # (left, right) road edge at the ego's row, m right of the ego
 
@@ -82,8 +82,10 @@ def _row_bounds(row: np.ndarray, c0: int, boundary_classes: tuple[int, ...]) -> 
 
 
 def _fit(bev, resolution, r_top, r_bot, c0, classes, width_range):
+    """Rows (pixel centres) and the continuous columns of their left and right bounds (the
+    free pixels between the boundaries), for rows of plausible width; None if too few."""
     lo, hi = width_range
-    rows, centres, widths = [], [], []
+    rows, lefts, rights = [], [], []
     for r in range(r_top, r_bot):
         if (bev[r] == EGO).any():
             continue  # the ego's box is drawn over whatever marking it is near: the row is not read
@@ -94,18 +96,29 @@ def _fit(bev, resolution, r_top, r_bot, c0, classes, width_range):
         if not lo <= width_m <= hi:
             continue
         rows.append(r + 0.5)  # pixel centre
-        centres.append((b[0] + b[1]) / 2.0 + 0.5)
-        widths.append(width_m)
+        lefts.append(b[0] + 1.0)
+        rights.append(float(b[1]))
     if len(rows) < MIN_ROWS or max(rows) - min(rows) < 2:
         return None
-    return np.asarray(rows), np.asarray(centres), float(np.median(widths))
+    return np.asarray(rows), np.asarray(lefts), np.asarray(rights)
+
+
+def _line(rows: np.ndarray, cols: np.ndarray, r_ego: float, c_ego: float, resolution: float) -> tuple[float, float]:
+    """A straight line through (row, col) points: (where it crosses the ego's row, in metres right
+    of the ego; its heading relative to the ego's, degrees, + = turned left)."""
+    slope, intercept = np.polyfit(rows, cols, 1)  # col = slope * row + intercept
+    # the lane runs up the raster; one row forward moves the line by -slope columns, i.e.
+    # +slope·res metres to the left: it points atan(slope) left of the ego's heading
+    return float((slope * r_ego + intercept - c_ego) * resolution), float(-math.degrees(math.atan(slope)))
 
 
 def lane_pose(bev: np.ndarray, resolution: float, ego_row: float) -> LanePose | None:
     """The ego's pose in its lane from one class raster (H, W); None when no lane is visible.
 
     Falls back to the road edges (``basis="road"``) when no row is bounded by lane markings
-    (decoders of weakly trained models often draw the road without its markings).
+    (decoders of weakly trained models often draw the road without its markings). The road
+    edges (``road_edges_m``) are two lines fitted apart, so that a road widening on one
+    side (a junction, another carriageway) leaves the other edge where it is.
     """
     bev = np.asarray(bev)
     h, w = bev.shape
@@ -114,30 +127,18 @@ def lane_pose(bev: np.ndarray, resolution: float, ego_row: float) -> LanePose | 
     c0 = math.floor(c_ego)
     r_top = max(0, math.floor(r_ego - AHEAD_M / resolution))
     r_bot = min(h, math.ceil(r_ego + BEHIND_M / resolution))
-    basis = "lane"
-    fit = _fit(bev, resolution, r_top, r_bot, c0, (MARKING, OFF_ROAD), LANE_WIDTH_RANGE_M)
-    if fit is None:
-        basis = "road"
-        fit = _fit(bev, resolution, r_top, r_bot, c0, (OFF_ROAD,), ROAD_WIDTH_RANGE_M)
+    lane = _fit(bev, resolution, r_top, r_bot, c0, (MARKING, OFF_ROAD), LANE_WIDTH_RANGE_M)
+    road = _fit(bev, resolution, r_top, r_bot, c0, (OFF_ROAD,), ROAD_WIDTH_RANGE_M)
+    fit, basis = (lane, "lane") if lane is not None else (road, "road")
     if fit is None:
         return None
-    road = _fit(bev, resolution, r_top, r_bot, c0, (OFF_ROAD,), ROAD_WIDTH_RANGE_M) if basis == "lane" else fit
-    lateral, heading = _line(fit, r_ego, c_ego, resolution)
+    rows, lefts, rights = fit
+    lateral, heading = _line(rows, (lefts + rights) / 2.0, r_ego, c_ego, resolution)
     edges = None
     if road is not None:
-        centre, _ = _line(road, r_ego, c_ego, resolution)
-        edges = (centre - road[2] / 2.0, centre + road[2] / 2.0)
-    return LanePose(lateral_m=lateral, heading_deg=heading, rows=len(fit[0]), basis=basis,
-                    half_width_m=fit[2] / 2.0, road_edges_m=edges)
-
-
-def _line(fit, r_ego: float, c_ego: float, resolution: float) -> tuple[float, float]:
-    """(centre at the ego's row in metres right of the ego, heading error in degrees) of a fit."""
-    rows, centres, _ = fit
-    slope, intercept = np.polyfit(rows, centres, 1)  # col = slope * row + intercept
-    # the lane runs up the raster; one row forward moves the centre by -slope columns, i.e.
-    # +slope·res metres to the left: the lane points atan(slope) left of the ego's heading
-    return float((slope * r_ego + intercept - c_ego) * resolution), float(-math.degrees(math.atan(slope)))
+        edges = tuple(_line(road[0], cols, r_ego, c_ego, resolution)[0] for cols in road[1:])
+    return LanePose(lateral_m=lateral, heading_deg=heading, rows=len(rows), basis=basis,
+                    half_width_m=float(np.median(rights - lefts)) * resolution / 2.0, road_edges_m=edges)
 
 
 def start_lane(p: LanePose | None) -> StartLane | None:
@@ -161,10 +162,10 @@ def offset_from_start_lane(p: LanePose | None, lane: StartLane | None) -> LanePo
     if lane.edge is not None and p.road_edges_m is not None:
         placed = p.road_edges_m[lane.edge] + lane.centre_from_edge_m
     if p.basis == "lane" and (placed is None or abs(p.lateral_m - placed) < lane.half_width_m):
-        return replace(p, half_width_m=lane.half_width_m)  # the markings bound the start lane: sharper
+        return p  # the markings bound the start lane: the sharper reading
     if placed is None:
         return None  # a road reading without an edge to place the lane from, or only another lane's markings
-    return replace(p, lateral_m=float(placed), basis="edge", half_width_m=lane.half_width_m)
+    return replace(p, lateral_m=float(placed), basis="edge")
 
 
 def back_in_lane(p: LanePose, lateral_m: float, heading_deg: float) -> bool:

@@ -28,8 +28,8 @@ PUSHES = ("hold", "left", "right", "brake")
 STEERING = ("left", "right")  # the pushes a recovery is read for; "hold" and "brake" do not steer the car away
 REAL_DISTURB = {"left": "30@{t}:3", "right": "-30@{t}:3"}
 BRAKE_FRAMES = 6
-# how each simulated drive ended (wmgen.eval.runner's end reasons), as the flags word it
-ENDS = {"steps": "drove on to the end", "collision": "crashed", "off_road": "left the road",
+# how a simulated drive ended (wmgen.eval.runner's end reasons), as the flags word it
+ENDS = {"steps": "drove to the end of the drive", "collision": "crashed", "off_road": "left the road",
         "blocked": "stopped on a clear road", "destination": "reached its destination"}
 PUSH_EFFECT_MIN = 0.01  # a push changing fewer decoded BEV pixels than this (vs. no push) is flagged
 
@@ -107,11 +107,20 @@ def _real_drive(ctx, agent, view, push: str) -> dict:
     return out
 
 
+def _outcome(real: dict) -> str:
+    """What the policy did in the simulator, for a flag: 'the policy left the road'."""
+    if real["pushed"] and not (real["crashed"] or real["off_road"]):
+        return "the policy " + ("recovered" if real["recovered"]
+                                else f"did not recover within {RECOVER_WINDOW * DT:g} s")
+    return "the policy " + ENDS.get(real["end"], real["end"])
+
+
 def _safety_failures(name: str, push: str, real: dict, warmup: int) -> list[dict]:
     """The simulator drive's closed-loop safety failure, if any (``sections._section``'s
     ``safety``): a crash, leaving the road, or a steering push not recovered from."""
-    after = f"{(real['frames'] - 1 - warmup) / 10:.1f} s after the push" if real["pushed"] else \
-        f"at {(real['frames'] - 1) / 10:.1f} s"
+    last = real["frames"] - 1  # the frame the drive ended on (10 Hz)
+    after = f"{(last - warmup) / 10:.1f} s after the push" if real["pushed"] and last >= warmup else \
+        f"at {last / 10:.1f} s" + (f", before the push at {warmup / 10:.1f} s" if real["pushed"] else "")
     dev = (f" (peak deviation {real['peak_deviation_m']:.1f} m from its lane at the push)"
            if real["peak_deviation_m"] is not None else "")
     what = f"{name}, {'push ' + push if real['pushed'] else push}: in the simulator the policy"
@@ -199,7 +208,7 @@ def counterfactuals(ctx) -> tuple[dict, dict]:
                 rec.update(recovered=None, steps_to_recover=None, ignored_push=True)
                 sec["flags"].append(f"{v.name}, push {push}: imagination ignores the push "
                                     f"({100 * rec['bev_changed']:.2f} % of decoded BEV pixels differ from no push; "
-                                    f"in the simulator the policy {ENDS.get(real['end'], real['end'])})")
+                                    f"in the simulator {_outcome(real)})")
             elif push in STEERING and rec["recovered"] is False:
                 sec["flags"].append(f"{v.name}, push {push}: no recovery in imagination")
             elif push in STEERING and rec["recovered"] is None:
@@ -207,8 +216,7 @@ def counterfactuals(ctx) -> tuple[dict, dict]:
                                     "any decoded BEV after the push")
             if rec["recovered"] and (real["crashed"] or real["recovered"] is False):
                 sec["flags"].append(f"{v.name}, push {push}: imagination recovers but the simulator does not "
-                                    f"(the policy {ENDS.get(real['end'], real['end'])}) — the model is "
-                                    "over-confident here")
+                                    f"({_outcome(real)}) — the model is over-confident here")
     ctx.imagined = imagined
     pushed = [r for r in rows if r["push"] in STEERING]
     sec["rows"] = rows

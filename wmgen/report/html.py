@@ -21,7 +21,7 @@ SECTION_ORDER = ("reconstruction", "surprise", "counterfactuals", "collisions", 
 
 _CSS = """
 body{font:14px/1.45 system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#1d232a;background:#f4f5f7}
-main{max-width:1100px;margin:0 auto;padding:16px 24px 48px}
+main{max-width:1180px;margin:0 auto;padding:16px 24px 48px}
 header{background:#1d2a3a;color:#fff;padding:14px 24px}header h1{margin:0;font-size:20px}
 header p{margin:4px 0 0;color:#c9d3de;font-size:12px;word-break:break-all}
 section{background:#fff;border-radius:6px;padding:12px 18px;margin:14px 0;box-shadow:0 1px 2px #0002}
@@ -33,8 +33,9 @@ caption{caption-side:top;text-align:left;font-size:12px;color:#46515c;padding:2p
 .ok{color:#1f6f3a}.na{color:#6b5200;background:#fff7d6;padding:6px 10px;border-radius:4px}
 table{border-collapse:collapse;margin:6px 0;font-size:13px}td,th{border:1px solid #d5d9de;padding:3px 8px;text-align:right}
 th{background:#eef1f4}td:first-child,th:first-child{text-align:left}
-figure{display:inline-block;margin:6px 10px 6px 0;vertical-align:top}figcaption{font-size:12px;color:#46515c;max-width:560px}
-img,video{display:block;border:1px solid #d5d9de;image-rendering:pixelated}
+figure{display:inline-block;margin:6px 10px 6px 0;vertical-align:top;max-width:100%}
+figcaption{font-size:12px;color:#46515c;max-width:560px}
+img,video{display:block;border:1px solid #d5d9de;image-rendering:pixelated;max-width:100%;height:auto}
 .headline{display:flex;flex-wrap:wrap;gap:10px;margin:8px 0}
 .headline div{background:#eef1f4;border-radius:5px;padding:6px 12px}.headline b{display:block;font-size:18px}
 .thr{font-size:12px;color:#46515c}
@@ -90,6 +91,7 @@ def _table(head: list[str], rows: list[list[str]], *, n: str) -> str:
 
 
 def _safety_item(text: str) -> str:
+    """One safety failure as a list item; ``text`` is HTML."""
     return f'<li class="safety"><b>safety failure</b>{text}</li>'
 
 

@@ -23,7 +23,7 @@ def reconstruction(sec: dict, page) -> str:
     classes = _table(["class"] + list(sec["class_iou"]),
                      [["IoU"] + [page.num(f"{p}.class_iou.{c}", 3) for c in sec["class_iou"]],
                       ["frames"] + [page.num(f"{p}.class_frames.{c}") for c in sec["class_iou"]]],
-                     n="training-appearance frames in which the class is present, real or decoded (row 'frames')")
+                     n="frames with the class in the real or decoded BEV (row 'frames'), training appearances")
     return (text + drives + "<h3>Per-class BEV IoU (training appearances)</h3>" + classes
             + "<h3>Frames: real camera | decoded camera | real BEV (route tinted) | decoded BEV</h3>")
 
@@ -43,7 +43,7 @@ def surprise(sec: dict, page) -> str:
     top = _table(["drive", "frame", "KL", "above threshold"],
                  [[esc(r["drive"]), page.num(f"{p}.top_frames.{i}.frame"), page.num(f"{p}.top_frames.{i}.kl", 3),
                    page.num(f"{p}.top_frames.{i}.above")] for i, r in enumerate(sec["top_frames"])],
-                 n=f"the {len(sec['top_frames'])} highest of {every} frames (every appearance)")
+                 n=f"{len(sec['top_frames'])} frames: the highest KL of {every} (every appearance)")
     return (text + "<h3>Mean KL per appearance</h3>" + apps + "<h3>Most surprising frames</h3>" + top
             + "<p>real camera | decoded camera | real BEV | decoded BEV</p>")
 
@@ -69,7 +69,8 @@ def counterfactuals(sec: dict, page) -> str:
                      page.num(f"{q}.imagined.predicted_collision_step"), page.num(f"{q}.imagined.lane_visible_steps"),
                      page.num(f"{q}.real.recovered") if r["real"]["pushed"] else "no push",
                      page.num(f"{q}.real.crashed"),
-                     page.num(f"{q}.real.peak_deviation_m", 2) if r["real"]["pushed"] else "–", esc(r["real"]["end"])])
+                     page.num(f"{q}.real.peak_deviation_m", 2) if r["real"]["pushed"] else "–",
+                     esc(r["real"]["end"])])
     table = _table(["drive", "push", "BEV changed vs no push", "start lane read from", "imagined: recovered",
                     "steps to recover", "peak |offset| from start lane m", "collision step", "lane visible steps",
                     "simulator: recovered", "crashed", "peak deviation m", "end"], rows,
@@ -144,7 +145,7 @@ def fidelity(sec: dict, page) -> str:
                     + [page.num(f"{q}.miou.{n}", 3) for n in preds])
     worst = _table(["fork", "plan", "simulator: crash s", "off road s"]
                    + [f"mIoU: {LABELS[n]}" if n == "model" else LABELS[n] for n in preds], rows,
-                   n=f"the {len(rows)} forks of {page.num(p + '.forks')} with the lowest model mIoU, one per row")
+                   n=f"{len(rows)} of {page.num(p + '.forks')} forks: those with the lowest model mIoU, one per row")
     return (text + "<h3>Imagined frames against the simulated ones, per horizon</h3>" + scores
             + "<h3>Collision forecast: a collision read from each BEV sequence against the simulator's crash</h3>"
             + none + collision
@@ -176,8 +177,9 @@ def closed_loop(sec: dict, page) -> str:
             cells.append(cell)
         rows.append(cells)
     settings = "".join(f"<li>{esc(a['label'])}: {esc(a['setting'])}</li>" for a in sec["agents"])
-    n = "; ".join(f"{esc(a['label'])} {page.num(f'{p}.agents.{i}.seed_groups')} seed group(s) of "
-                  f"{page.num(f'{p}.agents.{i}.drives_per_group')} drive(s)" for i, a in enumerate(sec["agents"]))
+    n = "seed groups per column: " + "; ".join(
+        f"{esc(a['label'])} {page.num(f'{p}.agents.{i}.seed_groups')} "
+        f"({page.num(f'{p}.agents.{i}.drives_per_group')} drive(s) each)" for i, a in enumerate(sec["agents"]))
     return f"<p>From {esc(sec['source'])}.</p>" + _table(head, rows, n=n) + f"<ul>{settings}</ul>"
 
 

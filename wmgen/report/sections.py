@@ -283,8 +283,7 @@ def summarise(report: dict) -> dict:
         for f in s.get("flags", []):
             findings.append({"section": sid, "severity": FLAG_SEVERITY.get(sid, "imagination"), "text": f})
         if not s.get("available", True):
-            findings.append({"section": sid, "severity": "unavailable",
-                             "text": f"{s['title']}: not available — {s['note']}"})
+            findings.append({"section": sid, "severity": "unavailable", "text": f"not available — {s['note']}"})
     findings.sort(key=lambda f: (SEVERITY.index(f["severity"]),
                                  SAFETY_KINDS.index(f["kind"]) if "kind" in f else 0, order.index(f["section"])))
     head: dict = {"safety_failures": sum(f["severity"] == "safety" for f in findings)}
