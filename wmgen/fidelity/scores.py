@@ -118,7 +118,9 @@ def frame_scores(pred_bev, true_bev, pred_rgb, true_rgb, cfg: BEVConfig) -> dict
     """Scores of one predicted frame: BEV (H, W) class ids, RGB (NCAM, H, W, 3) uint8."""
     inter, union = class_counts(pred_bev, true_bev)
     pp, tp = lane_pose(pred_bev, cfg.resolution, cfg.ego_row), lane_pose(true_bev, cfg.resolution, cfg.ego_row)
-    lane = None if pp is None or tp is None else {
+    # compared only when both read the same thing: a lane from its markings, or the road from its edges
+    same = pp is not None and tp is not None and pp.basis == tp.basis
+    lane = None if not same else {
         "lateral_err_m": abs(pp.lateral_m - tp.lateral_m), "heading_err_deg": abs(pp.heading_deg - tp.heading_deg)}
     if lane is not None:
         lane = {k: round(v, 4) for k, v in lane.items()}
