@@ -189,6 +189,24 @@ def test_no_fidelity_skips_the_section(tiny_checkpoint, tmp_path):
     assert "video" not in _section_html(out, "fidelity")
 
 
+def test_an_earlier_report_is_kept_unless_overwrite(tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "r.html"
+    args = ["report", "--checkpoint", str(tiny_checkpoint), "--out", str(out), "--scenarios", "highway",
+            "--seeds", "1", "--steps", "12", "--warmup", "4", "--horizon", "4", "--real-steps", "8", "--no-eval",
+            "--no-fidelity", "--quiet"]
+    # report.json beside the page is someone else's file: refused before any work, kept as it was
+    out.with_suffix(".json").write_text('{"mine": 1}')
+    assert main(args) == 2
+    assert "r.json: exists; pass --overwrite" in capsys.readouterr().err
+    assert out.with_suffix(".json").read_text() == '{"mine": 1}' and not out.exists()
+    assert main([*args, "--overwrite"]) == 0
+    first = out.read_bytes()
+    assert main(args) == 2 and out.read_bytes() == first  # the report itself, too
+    capsys.readouterr()
+    inside = ["report", "--checkpoint", str(tiny_checkpoint), "--out", str(tiny_checkpoint / "step_000002" / "x.html")]
+    assert main(inside) == 2 and "checkpoint folder" in capsys.readouterr().err
+
+
 def test_fidelity_options_are_checked_before_the_report_runs(tiny_checkpoint, tmp_path, capsys):
     args = ["report", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r.html")]
     assert main([*args, "--fidelity-plans", "replay,nope"]) == 2

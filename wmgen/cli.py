@@ -326,7 +326,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         fresh_eval=not args.no_eval, eval_steps=args.eval_steps, workers=args.workers, warmup=args.warmup,
         horizon=args.horizon, real_steps=args.real_steps, fidelity=not args.no_fidelity,
         fidelity_drives=args.fidelity_drives, fidelity_plans=tuple(args.fidelity_plans),
-        fidelity_horizons=tuple(args.fidelity_horizons), fidelity_clips=args.fidelity_clips, progress=not args.quiet,
+        fidelity_horizons=tuple(args.fidelity_horizons), fidelity_clips=args.fidelity_clips,
+        overwrite=args.overwrite, progress=not args.quiet,
     )
     report = build_report(cfg)
     print(f"wrote {args.out} and {json_path(args.out)}: {report['summary']['flags']} finding(s)")
@@ -565,6 +566,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("report", cmd_report, "Write a self-contained HTML safety-inspection report (+ report.json) of a checkpoint.")
     p.add_argument("--checkpoint", required=True, help="run directory or step_* folder written by `wmgen train`")
     p.add_argument("--out", required=True, help="the .html file to write; report.json goes beside it")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier report (its .html, .json and fresh-eval .eval.json)")
     p.add_argument("--decoder", default="stylegan", help="registered decoder (default: the model's own stylegan)")
     p.add_argument("--decoder-checkpoint", default=None, help="folder of a post-hoc decoder (`wmgen train-decoder`)")
     p.add_argument("--scenarios", type=_csv, default=["highway", "roundabout"], help="scenarios of the fresh drives")

@@ -175,7 +175,8 @@ def run_demo(cfg: DemoConfig) -> dict:
     report = build_report(ReportConfig(
         checkpoint=wm, out=str(html), scenarios=scale.scenarios[:1] if tiny else scale.scenarios, seeds=1,
         steps=scale.report_steps, results=tuple(paths), warmup=scale.warmup, horizon=scale.horizon,
-        real_steps=scale.real_steps, progress=cfg.progress))
+        real_steps=scale.real_steps, progress=cfg.progress,
+        overwrite=True))  # the demo's own folder, checked above: a rerun replaces its report
     written.update(report=str(html), report_json=str(json_path(html)))
     if cfg.progress:
         print(f"report: {report['summary']['flags']} finding(s); open file://{html.resolve()}", flush=True)

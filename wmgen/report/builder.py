@@ -52,6 +52,7 @@ class ReportConfig:
     fidelity_plans: tuple[str, ...] = ("replay", "push-left", "push-right", "ram")  # wmgen.fidelity.plans
     fidelity_horizons: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0)  # seconds after the fork's last real frame
     fidelity_clips: int = 3  # forks with the lowest model mIoU at the longest horizon shown as clips
+    overwrite: bool = False  # replace an earlier report (the HTML, its report.json, its fresh eval's results)
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -200,8 +201,12 @@ def _build(cfg: ReportConfig) -> dict:
     from wmgen.sim.config import SensorConfig
     from wmgen.training.checkpoint import load_model
 
+    from wmgen.fileio import check_output
+
     t0 = time.perf_counter()
     out = Path(cfg.out)
+    for target in report_outputs(cfg):  # before any work: nothing is replaced unless asked
+        check_output(target, cfg.overwrite)
     for p in cfg.results:
         if not Path(p).is_file():
             raise FileNotFoundError(f"--results {p}: file not found (write one with `wmgen eval --out`)")
@@ -254,6 +259,16 @@ def _build(cfg: ReportConfig) -> dict:
         bar.update(1)
         bar.close()
     return report
+
+
+def report_outputs(cfg: ReportConfig) -> list[Path]:
+    """Every file a report writes: the HTML, report.json beside it and, when no results are
+    given, the fresh evaluation's results (``X.eval.json``)."""
+    out = Path(cfg.out)
+    files = [out, json_path(out)]
+    if not cfg.results and cfg.fresh_eval:
+        files.append(out.with_suffix(".eval.json"))
+    return files
 
 
 def json_path(html: str | Path) -> Path:
