@@ -331,3 +331,19 @@ def test_a_moved_run_resumes_and_a_foreign_manifest_above_is_no_dataset(world, t
     assert json.loads(out)["steps_this_call"] == 0
     (world / "manifest.json").write_text(json.dumps({"name": "a web app"}))  # a generic name, not wmgen's
     assert check_output_dir(world / "out") == world / "out"
+
+
+def test_a_results_file_of_the_wrong_shape_is_named_before_any_work(world, capsys):
+    bad = {"list.json": "[1, 2]", "no-agent.json": json.dumps({"format": "wmgen-eval-v1", "config": {}, "summary": {},
+                                                                "per_scenario": {}, "drives": []}),
+           "broken.json": "{not json"}
+    for name, text in bad.items():
+        (world / name).write_text(text)
+    for name, words in (("list.json", "not a wmgen eval results file"), ("no-agent.json", "field 'agent'"),
+                        ("broken.json", "not JSON")):
+        out = world / f"r-{name}.html"
+        assert main(["report", "--checkpoint", str(world / "run"), "--out", str(out), "--results",
+                     str(world / name)]) == 1
+        assert words in _error(capsys.readouterr().err, "report") and not out.exists()
+        assert main(["compare", str(world / name)]) == 1
+        assert words in _error(capsys.readouterr().err, "compare")

@@ -34,17 +34,37 @@ ROWS = [
 ]
 
 
+class ResultsFileError(ValueError):
+    """A results file that is not JSON or not of ``wmgen eval``'s shape (bad data: the CLI exits 1)."""
+
+    exit_code = 1
+
+
 def load_results(path: str | Path) -> dict:
+    """A ``wmgen eval`` results file, its shape checked (``ResultsFileError`` naming the field)."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: results file not found (write one with `wmgen eval --out`)") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e})") from e
-    if data.get("format") != "wmgen-eval-v1":
-        raise ValueError(f"{path}: not a wmgen eval results file (format {data.get('format')!r})")
+        raise ResultsFileError(f"{path}: not JSON ({e})") from e
+    if not isinstance(data, dict) or data.get("format") != "wmgen-eval-v1":
+        found = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise ResultsFileError(f"{path}: not a wmgen eval results file (format {found!r}); write one with "
+                               "`wmgen eval --out`")
+    for key, kind in RESULTS_FIELDS.items():
+        if not isinstance(data.get(key), kind):
+            raise ResultsFileError(f"{path}: field {key!r} is missing or not a {kind.__name__}: the file is damaged "
+                                   "or was edited; write it again with `wmgen eval --out`")
+    if not isinstance(data["agent"].get("kind"), str):
+        raise ResultsFileError(f"{path}: field 'agent.kind' is missing: the file is damaged; write it again with "
+                               "`wmgen eval --out`")
     return data
+
+
+RESULTS_FIELDS = {"config": dict, "agent": dict, "summary": dict, "per_scenario": dict, "drives": list}
+"""The fields every reader of a results file uses, and their JSON types."""
 
 
 def _plan_difference(a: dict, b: dict) -> str | None:

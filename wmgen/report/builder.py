@@ -207,9 +207,12 @@ def _build(cfg: ReportConfig) -> dict:
     out = Path(cfg.out)
     for target in report_outputs(cfg):  # before any work: nothing is replaced unless asked
         check_output(target, cfg.overwrite)
+    from wmgen.eval.table import load_results
+
     for p in cfg.results:
         if not Path(p).is_file():
             raise FileNotFoundError(f"--results {p}: file not found (write one with `wmgen eval --out`)")
+        load_results(p)  # a file of the wrong shape is named before any work
     model, meta = load_model(cfg.checkpoint)
     if not meta.get("sensors"):
         raise WmgenError(f"{cfg.checkpoint}: the checkpoint records no sensor config; retrain it with this wmgen")
