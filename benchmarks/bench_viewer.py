@@ -287,10 +287,11 @@ async def truth_websocket_latency(server, url: str, steps: int) -> dict:
             t = await _press_to_frame_ms(client, step_id, image_id)
             if k >= 3:
                 ms[setting].append(t)
+    source = app.session.state.episode.source  # read before the close frees the client's session
     await client.close()
     return {
         "decoder": "stylegan",
-        "episode": app.session.state.episode.source,
+        "episode": source,
         **{setting: _stats(v) for setting, v in ms.items()},
     }
 
