@@ -106,7 +106,7 @@ class ImaginationScorer:
 
         self.model, self.decoder, self.sensors = model, decoder, sensors
         self.warmup = warmup
-        self.horizons = dict(horizon_steps)  # label ("1.0") -> frames after t0
+        self.horizons = dict(horizon_steps)  # label ("0.5", "1") -> frames after t0
         self.k = max(self.horizons.values())
         self.reader = reader
         self.steps_diffusion = steps_diffusion
