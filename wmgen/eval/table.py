@@ -63,7 +63,7 @@ def load_results(path: str | Path) -> dict:
     return data
 
 
-RESULTS_FIELDS = {"config": dict, "agent": dict, "summary": dict, "per_scenario": dict, "drives": list}
+RESULTS_FIELDS = {"config": dict, "agent": dict, "summary": dict, "drives": list}
 """The fields every reader of a results file uses, and their JSON types."""
 
 
