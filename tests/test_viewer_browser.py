@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 
@@ -23,6 +24,21 @@ def _playwright():
     if not (os.path.isfile(CHROMIUM) or shutil.which("chromium")):
         pytest.skip("chromium not installed: apt-get install chromium")
     return sync_playwright
+
+
+@contextlib.contextmanager
+def _in_chromium(sync_playwright, app):
+    """(url, browser): ``app`` started and a headless Chromium launched; both stopped after."""
+    url = app.start()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"])
+            try:
+                yield url, browser
+            finally:
+                browser.close()
+    finally:
+        app.stop()
 
 
 def _wait_step(page, n: int, timeout: float = TIMEOUT_MS) -> None:
@@ -66,86 +82,76 @@ def test_viewer_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
             export_dir=str(tmp_path / "exports"),
         )
     )
-    url = app.start()
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"]
-            )
-            try:
-                one = browser.new_page(viewport={"width": 900, "height": 800})
-                one.set_default_timeout(TIMEOUT_MS)
-                one.goto(url + PAGE_QUERY)
-                _wait_step(one, 3, )  # the warm-up (4 real frames) is done
-                for name in (
-                    "◀ left",
-                    "▶ right",
-                    "▲ accelerate",
-                    "▼ brake",
-                    "push 30° left",
-                    "push 30° right",
-                    "▶ play",
-                    "step",
-                    "branch here",
-                    "reset",
-                ):
-                    assert one.get_by_role("button", name=name, exact=True).count() == 1, name
-                text = one.inner_text("body")
-                for label in (
-                    "steering °",
-                    "acceleration",
-                    "timeline step",
-                    "decoder",
-                    "KL(q‖p)",
-                    "prior std",
-                ):
-                    assert label in text, label
-                one.wait_for_function(
-                    "() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 2"
-                )
-                camera_before = _frames(one)[0]
-                digest_before = _digest(one, camera_before)
+    with _in_chromium(sync_playwright, app) as (url, browser):
+        one = browser.new_page(viewport={"width": 900, "height": 800})
+        one.set_default_timeout(TIMEOUT_MS)
+        one.goto(url + PAGE_QUERY)
+        _wait_step(one, 3, )  # the warm-up (4 real frames) is done
+        for name in (
+            "◀ left",
+            "▶ right",
+            "▲ accelerate",
+            "▼ brake",
+            "push 30° left",
+            "push 30° right",
+            "▶ play",
+            "step",
+            "branch here",
+            "reset",
+        ):
+            assert one.get_by_role("button", name=name, exact=True).count() == 1, name
+        text = one.inner_text("body")
+        for label in (
+            "steering °",
+            "acceleration",
+            "timeline step",
+            "decoder",
+            "KL(q‖p)",
+            "prior std",
+        ):
+            assert label in text, label
+        one.wait_for_function(
+            "() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 2"
+        )
+        camera_before = _frames(one)[0]
+        digest_before = _digest(one, camera_before)
 
-                _press(one, "◀ left")
-                _wait_step(one, 4)
-                one.wait_for_function(
-                    "old => ![...document.images].some(i => i.src === old)", arg=camera_before
-                )
-                camera_after = _frames(one)[0]
-                assert camera_after != camera_before
-                assert _digest(one, camera_after) != digest_before
-                (first,) = app.apps.values()
-                assert abs(first.session.state.steps[3].applied[0] - 15 / 45) < 1e-6  # the left tap
+        _press(one, "◀ left")
+        _wait_step(one, 4)
+        one.wait_for_function(
+            "old => ![...document.images].some(i => i.src === old)", arg=camera_before
+        )
+        camera_after = _frames(one)[0]
+        assert camera_after != camera_before
+        assert _digest(one, camera_after) != digest_before
+        (first,) = app.apps.values()
+        assert abs(first.session.state.steps[3].applied[0] - 15 / 45) < 1e-6  # the left tap
 
-                # a second tab gets its own episode: stepping there leaves the first alone
-                two = browser.new_page(viewport={"width": 900, "height": 800})
-                two.set_default_timeout(TIMEOUT_MS)
-                two.goto(url + PAGE_QUERY)
-                _wait_step(two, 3, )
-                _press(two, "step")
-                _wait_step(two, 4)
-                _press(two, "step")
-                _wait_step(two, 5)
-                assert "step 4 /" in one.inner_text("body") and "step 5 /" not in one.inner_text(
-                    "body"
-                )
-                assert len(app.apps) == 2
-                lengths = sorted(len(a.session.state.steps) for a in app.apps.values())
-                assert lengths == [5, 6]
+        # a second tab gets its own episode: stepping there leaves the first alone
+        two = browser.new_page(viewport={"width": 900, "height": 800})
+        two.set_default_timeout(TIMEOUT_MS)
+        two.goto(url + PAGE_QUERY)
+        _wait_step(two, 3, )
+        _press(two, "step")
+        _wait_step(two, 4)
+        _press(two, "step")
+        _wait_step(two, 5)
+        assert "step 4 /" in one.inner_text("body") and "step 5 /" not in one.inner_text(
+            "body"
+        )
+        assert len(app.apps) == 2
+        lengths = sorted(len(a.session.state.steps) for a in app.apps.values())
+        assert lengths == [5, 6]
 
-                # export from the page: the GUI names the file it wrote
-                one.get_by_text("Export", exact=True).dispatch_event("click")  # open the folder
-                _press(one, ".webm")
-                one.wait_for_function(
-                    "() => document.body.innerText.includes('wrote')"
-                )
-                written = [p for p in (tmp_path / "exports").iterdir() if p.suffix == ".webm"]
-                assert len(written) == 1 and written[0].stat().st_size > 0
-                assert written[0].name in one.inner_text("body")
-            finally:
-                browser.close()
-    finally:
-        app.stop()
+        # export from the page: the GUI names the file it wrote
+        one.get_by_text("Export", exact=True).dispatch_event("click")  # open the folder
+        _press(one, ".webm")
+        one.wait_for_function(
+            "() => document.body.innerText.includes('wrote')"
+        )
+        written = [p for p in (tmp_path / "exports").iterdir() if p.suffix == ".webm"]
+        assert len(written) == 1 and written[0].stat().st_size > 0
+        assert written[0].name in one.inner_text("body")
 
 
 def _tile_spread(page, src: str, tile: int, tiles: int) -> float:
@@ -187,63 +193,53 @@ def test_truth_toggle_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
             fresh_frames=12,
         )
     )
-    url = app.start()
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"]
-            )
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 900})
-                page.set_default_timeout(TIMEOUT_MS)
-                page.goto(url + PAGE_QUERY)
-                _wait_step(page, 3)
-                page.wait_for_function(
-                    "() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 2"
-                )
-                two_tiles = _camera_width(page)
-                (client,) = app.apps.values()
-                assert client.gui_truth.value is False  # off by default
+    with _in_chromium(sync_playwright, app) as (url, browser):
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.set_default_timeout(TIMEOUT_MS)
+        page.goto(url + PAGE_QUERY)
+        _wait_step(page, 3)
+        page.wait_for_function(
+            "() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 2"
+        )
+        two_tiles = _camera_width(page)
+        (client,) = app.apps.values()
+        assert client.gui_truth.value is False  # off by default
 
-                # a recorded episode: a third, empty tile and the reason in the status
-                page.get_by_label("truth (simulator)").dispatch_event("click")
-                page.wait_for_function(
-                    "() => document.body.innerText.includes('recorded episode has no simulator')"
-                )
-                page.wait_for_function(
-                    "w => [...document.images].filter(i => i.src.startsWith('blob:'))[0]"
-                    ".naturalWidth > 1.4 * w",
-                    arg=two_tiles,
-                )
-                assert _tile_spread(page, _frames(page)[0], 2, 3) < 20
+        # a recorded episode: a third, empty tile and the reason in the status
+        page.get_by_label("truth (simulator)").dispatch_event("click")
+        page.wait_for_function(
+            "() => document.body.innerText.includes('recorded episode has no simulator')"
+        )
+        page.wait_for_function(
+            "w => [...document.images].filter(i => i.src.startsWith('blob:'))[0]"
+            ".naturalWidth > 1.4 * w",
+            arg=two_tiles,
+        )
+        assert _tile_spread(page, _frames(page)[0], 2, 3) < 20
 
-                # a fresh drive: the simulator's frames and the IoU readout
-                client.gui_source.value = "fresh"
-                page.get_by_text("Episode", exact=True).dispatch_event("click")  # open the folder
-                _press(page, "start episode")
-                page.wait_for_function(
-                    "() => document.body.innerText.includes('fresh:highway')"
-                    " && document.body.innerText.includes('truth (simulator): BEV mIoU')"
-                )
-                _wait_step(page, 3)
-                before = _frames(page)[0]
-                _press(page, "◀ left")
-                _wait_step(page, 4)
-                page.wait_for_function(
-                    "old => ![...document.images].some(i => i.src === old)", arg=before
-                )
-                text = page.inner_text("body")
-                assert "truth (simulator): BEV mIoU" in text and "vehicle IoU" in text
-                camera, bev = _frames(page)[:2]
-                # simulated pictures in the third tiles, not flat placeholders
-                assert _tile_spread(page, camera, 2, 3) > 20 and _tile_spread(page, bev, 2, 3) > 20
-                s = client.session
-                assert s.current.t == 4 and s.state.truth.cache.get(s.current.uid) is not None
-                page.screenshot(path=str(tmp_path / "truth.png"))
-            finally:
-                browser.close()
-    finally:
-        app.stop()
+        # a fresh drive: the simulator's frames and the IoU readout
+        client.gui_source.value = "fresh"
+        page.get_by_text("Episode", exact=True).dispatch_event("click")  # open the folder
+        _press(page, "start episode")
+        page.wait_for_function(
+            "() => document.body.innerText.includes('fresh:highway')"
+            " && document.body.innerText.includes('truth (simulator): BEV mIoU')"
+        )
+        _wait_step(page, 3)
+        before = _frames(page)[0]
+        _press(page, "◀ left")
+        _wait_step(page, 4)
+        page.wait_for_function(
+            "old => ![...document.images].some(i => i.src === old)", arg=before
+        )
+        text = page.inner_text("body")
+        assert "truth (simulator): BEV mIoU" in text and "vehicle IoU" in text
+        camera, bev = _frames(page)[:2]
+        # simulated pictures in the third tiles, not flat placeholders
+        assert _tile_spread(page, camera, 2, 3) > 20 and _tile_spread(page, bev, 2, 3) > 20
+        s = client.session
+        assert s.current.t == 4 and s.state.truth.cache.get(s.current.uid) is not None
+        page.screenshot(path=str(tmp_path / "truth.png"))
 
 
 def test_token_url_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
@@ -268,23 +264,13 @@ def test_token_url_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
             export_dir=str(tmp_path / "exports"),
         )
     )
-    url = app.start()
-    assert "?token=" in url
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"]
-            )
-            try:
-                page = browser.new_page()
-                page.set_default_timeout(TIMEOUT_MS)
-                page.goto(url + "&fixedDpr=0.5")
-                _wait_step(page, 3)
-                assert len(app.apps) == 1
-                other = browser.new_context().new_page()  # no cookie: a page without the token
-                response = other.goto(url.partition("?")[0])
-                assert response.status == 403 and "token" in other.inner_text("body")
-            finally:
-                browser.close()
-    finally:
-        app.stop()
+    with _in_chromium(sync_playwright, app) as (url, browser):
+        assert "?token=" in url
+        page = browser.new_page()
+        page.set_default_timeout(TIMEOUT_MS)
+        page.goto(url + "&fixedDpr=0.5")
+        _wait_step(page, 3)
+        assert len(app.apps) == 1
+        other = browser.new_context().new_page()  # no cookie: a page without the token
+        response = other.goto(url.partition("?")[0])
+        assert response.status == 403 and "token" in other.inner_text("body")
