@@ -5,6 +5,8 @@
 
 Single thread (``cv2.setNumThreads(1)``): collection runs one worker per core.
 The target: for the ``small`` preset, rendering adds <= 25 % to ``env.step``.
+``render_ms`` is the whole suite, the range scan included where the preset has one;
+``range_ms`` is the scan alone (``wmgen.sim.range_sensor.render_range``, noise included).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 from wmgen.sim.bev import colorize_bev
 from wmgen.sim.config import SENSOR_PRESETS
 from wmgen.sim.geometry import extract_road_geometry
+from wmgen.sim.range_sensor import render_range
 from wmgen.sim.sensors import SensorSuite
 from wmgen.sim.state import SceneState
 
@@ -109,6 +112,8 @@ def scene_from_env(env, road=None) -> SceneState:
         route=_route_ahead(env),
         road=road if road is not None else extract_road_geometry(u.road.network),
         speed=float(ego.speed),
+        vehicle_velocities=np.array([[v.velocity[0], -v.velocity[1]] for v in others]).reshape(-1, 2),
+        ego_velocity=np.array([ego.velocity[0], -ego.velocity[1]]),
     )
 
 
@@ -138,8 +143,16 @@ def bench(frames: int) -> dict:
                 t0 = time.perf_counter()
                 suite.render(sc, "clear", rng)
                 ms.append((time.perf_counter() - t0) * 1e3)
+            range_ms = []
+            if cfg.range is not None:
+                for sc in scenes:
+                    t0 = time.perf_counter()
+                    render_range(cfg.range, sc, rng)
+                    range_ms.append((time.perf_counter() - t0) * 1e3)
             row = {
                 "scenario": scen, "preset": preset, "render_ms": float(np.median(ms)),
+                "range_ms": float(np.median(range_ms)) if range_ms else None,
+                "range_beams": None if cfg.range is None else cfg.range.beams,
                 "render_p90_ms": float(np.percentile(ms, 90)), "step_ms": float(np.median(step_ms)),
                 "vehicles": int(len(scenes[-1].vehicles)), "resets": resets,
             }
@@ -149,10 +162,12 @@ def bench(frames: int) -> dict:
 
 
 def print_table(results: dict) -> None:
-    print(f"{'scenario':<11} {'preset':<6} {'veh':>4} {'step ms':>8} {'render ms':>10} {'p90 ms':>7} {'overhead':>9} {'resets':>6}")
+    print(f"{'scenario':<11} {'preset':<9} {'veh':>4} {'step ms':>8} {'render ms':>10} {'p90 ms':>7} {'overhead':>9} "
+          f"{'resets':>6} {'range ms':>9}")
     for r in results["rows"]:
-        print(f"{r['scenario']:<11} {r['preset']:<6} {r['vehicles']:>4} {r['step_ms']:>8.2f} "
-              f"{r['render_ms']:>10.2f} {r['render_p90_ms']:>7.2f} {r['overhead_pct']:>8.1f}% {r['resets']:>6}")
+        scan = "-" if r.get("range_ms") is None else f"{r['range_ms']:.3f}"
+        print(f"{r['scenario']:<11} {r['preset']:<9} {r['vehicles']:>4} {r['step_ms']:>8.2f} "
+              f"{r['render_ms']:>10.2f} {r['render_p90_ms']:>7.2f} {r['overhead_pct']:>8.1f}% {r['resets']:>6} {scan:>9}")
 
 
 def picture(obs: dict, scale: int) -> np.ndarray:

@@ -39,6 +39,16 @@ class DecoderSpec:
     image_width: int
     bev_size: int
     bev_classes: int
+    # "vector": z = [s_t, H_t-1]; "bev": z is the flat scene grid [s_t, H_t-1] of
+    # (state_channels + history_channels) × rows × cols cells, described by ``grid``
+    layout: str = "vector"
+    grid: dict | None = None  # the grid's geometry and the cameras (wmgen.model.grid_rssm.grid_layout)
+
+    def __post_init__(self) -> None:
+        if self.layout not in ("vector", "bev"):
+            raise ValueError(f"decoder spec: layout must be 'vector' or 'bev', got {self.layout!r}")
+        if self.layout == "bev" and not self.grid:
+            raise ValueError("decoder spec: layout 'bev' needs the grid's geometry (spec.grid)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,9 +70,13 @@ class Decoder(nn.Module):
 
     name: ClassVar[str] = ""
     joint: ClassVar[bool] = True
+    layouts: ClassVar[tuple[str, ...]] = ("vector",)  # the state layouts (DecoderSpec.layout) it accepts
 
     def __init__(self, spec: DecoderSpec, config: Any) -> None:
         super().__init__()
+        if spec.layout not in self.layouts:
+            raise ValueError(f"the {self.name} decoder accepts the state layouts {self.layouts}, not "
+                             f"{spec.layout!r}: pick a decoder that does (wmgen decoders list them)")
         self.spec = spec
         self.config = config
 

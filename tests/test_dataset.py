@@ -55,6 +55,8 @@ def test_item_shapes_dtypes_and_ranges(dataset):
         "extrinsics": ((1, 4, 4), torch.float32),
         "drive_index": ((), torch.int64),
         "start": ((), torch.int64),
+        "range": ((WINDOW, 64), torch.float32),  # the tiny preset's 64-beam range scan
+        "range_rate": ((WINDOW, 64), torch.float32),
     }
     assert {k: (tuple(v.shape), v.dtype) for k, v in x.items()} == expected
     for i in range(len(ds)):

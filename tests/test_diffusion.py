@@ -203,6 +203,18 @@ def test_bad_config_and_sizes_are_named():
         build_decoder("diffusion", odd)
 
 
+def test_configs_written_before_the_grid_fields_load():
+    from pathlib import Path
+
+    from wmgen.decoders.diffusion import DiffusionConfig
+
+    meta = json.loads((Path(__file__).parents[1] / "checkpoints/small-wm-diffusion/decoder.json").read_text())
+    assert "grid_channels" not in meta["config"] and "layout" not in meta["spec"]
+    assert DiffusionConfig(**meta["config"]).grid_channels == DiffusionConfig().grid_channels
+    with pytest.raises(ValueError, match="diffusion.cond_channels"):
+        DiffusionConfig(cond_channels=0)
+
+
 def test_decoders_command_lists_diffusion_installed(capsys):
     assert main(["decoders", "--json"]) == 0
     rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}

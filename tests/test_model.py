@@ -322,10 +322,11 @@ def test_presets_and_dotted_overrides():
     from wmgen.model.presets import MODEL_PRESETS, model_preset
     from wmgen.sim.config import SENSOR_PRESETS
 
-    for name in MODEL_PRESETS:  # each model preset fits its own sensor preset
-        cfg = model_preset(name, SENSOR_PRESETS[name])
-        assert cfg.image_size == SENSOR_PRESETS[name].cameras[0].width
-        assert cfg.bev_size == SENSOR_PRESETS[name].bev.size
+    for name in MODEL_PRESETS:  # each model preset fits its own sensor preset (tiny-bev: tiny's)
+        sensors = SENSOR_PRESETS[name.removesuffix("-bev")]
+        cfg = model_preset(name, sensors)
+        assert cfg.image_size == sensors.cameras[0].width
+        assert cfg.bev_size == sensors.bev.size
     cfg = model_preset("tiny", **{"switch_prob": 0.3, "rssm.state_dim": 8, "decoder_config.style_dim": 8})
     assert cfg.switch_prob == 0.3 and cfg.rssm.state_dim == 8 and cfg.decoder_config["style_dim"] == 8
     assert cfg.decoder_config["base_channels"] == 32  # the rest of the dict is kept
@@ -388,4 +389,5 @@ def test_small_preset_is_the_shipped_models_config(mode):
     if mode == "bc":  # bc has no KL: its settings are irrelevant (the bc checkpoint predates them)
         kl = {f: getattr(shipped.loss, f) for f in ("kl_weight", "kl_rep", "history_kl_grad")}
         preset = replace(preset, loss=replace(preset.loss, **kl))
-    assert preset == shipped
+    # the camera rig is recorded from the sensors since the grid layout; the vector layout does not read it
+    assert preset == replace(shipped, cameras=preset.cameras)

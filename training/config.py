@@ -10,6 +10,8 @@ TRAIN_PRESETS: dict[str, dict] = {
     "small": {"batch_size": 8, "lr": 6e-4, "steps": 3000, "checkpoint_every": 250},
     "paper": {"batch_size": 64, "lr": 1e-4, "steps": 200_000, "checkpoint_every": 2000},
 }
+TRAIN_PRESETS["tiny-bev"] = TRAIN_PRESETS["tiny"]
+TRAIN_PRESETS["small-bev"] = {**TRAIN_PRESETS["small"], "steps": 2000}
 
 
 @dataclass(frozen=True)

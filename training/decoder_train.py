@@ -76,12 +76,13 @@ def world_model_fingerprint(checkpoint: str | os.PathLike) -> dict:
     from wmgen.training.checkpoint import resolve_checkpoint
 
     ckpt = resolve_checkpoint(checkpoint)
+    from wmgen.model.world_model import WorldModelConfig
+
     model_cfg = json.loads((ckpt / "config.json").read_text())["model"]
-    rssm = model_cfg["rssm"]
     return {
         "checkpoint": str(ckpt),
         "model_sha256": file_sha256(ckpt / "model.safetensors"),
-        "latent_dim": int(rssm["state_dim"]) + int(rssm["history_dim"]),
+        "latent_dim": WorldModelConfig.from_dict(model_cfg).latent_dim,
         "mode": model_cfg.get("mode"),
     }
 
@@ -138,17 +139,7 @@ def load_trained_decoder(folder: str | os.PathLike, checkpoint: str | os.PathLik
 
 
 def _spec(model):
-    from wmgen.decoders.base import DecoderSpec
-
-    c = model.cfg
-    return DecoderSpec(
-        latent_dim=c.latent_dim,
-        num_cameras=c.num_cameras,
-        image_height=c.image_size,
-        image_width=c.image_size,
-        bev_size=c.bev_size,
-        bev_classes=c.bev_classes,
-    )
+    return model.decoder_spec()
 
 
 def _build(cfg: TrainDecoderConfig, model):

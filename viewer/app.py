@@ -254,19 +254,21 @@ class ViewerSession:
         a = np.clip(np.asarray(a, np.float32), -1.0, 1.0)
         cur.applied = a
         at = torch.from_numpy(a)[None]  # (1, 2)
-        h = self.model.rssm.history(cur.history, cur.state, at)  # H_t
-        prior = self.model.rssm.prior(h, at)  # p(s_{t+1} | H_t, a_t)
+        m = self.model
+        h = m.history_step(cur.history, cur.state, at)  # H_t
+        v = torch.tensor([[cur.speed]], dtype=torch.float32)
+        prior, h, _ = m.prior_step(h, at, v)  # p(s_{t+1} | H_t, a_t); the grid: H_t moved by the bicycle
         s = prior.mean
         t = cur.t + 1
         kl = math.nan
         ep = st.episode
         if t < ep.frames:  # a real frame to compare with: posterior of it given the imagined past
-            post = self.model.rssm.posterior(st.obs[:, t], h, at)
+            post = m.posterior_step(st.obs[:, t], h, at)
             kl = float(gaussian_kl(post, prior)[0])
         pose, speed = fr.bicycle_step(cur.pose, cur.speed, a)
         rec = StepRecord(
             t=t, kind="imagined", state=s, history=h,
-            policy_action=self.model.policy(s, h)[0].numpy().copy(),
+            policy_action=m.policy_action(s, h, torch.tensor([[speed]], dtype=torch.float32))[0].numpy().copy(),
             prior_std=float(prior.std.mean()), kl=kl, pose=pose, speed=speed, source=command.kind,
         )  # fmt: skip
         st.steps.append(rec)

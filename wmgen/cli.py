@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 from wmgen import __version__
 from wmgen.errors import WmgenError
 from wmgen.sim.config import SENSOR_PRESETS
+from wmgen.training.config import TRAIN_PRESETS
 
 
 class UserError(WmgenError):
@@ -432,7 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("train", cmd_train, "Train the world model (--mode wm) or the behaviour-cloning ablation (--mode bc).")
     p.add_argument("--data", required=True, help="dataset directory written by `wmgen collect`")
     p.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl)")
-    p.add_argument("--preset", default="small", choices=["tiny", "small", "paper"], help="model preset (default: small)")
+    p.add_argument("--preset", default="small", choices=list(TRAIN_PRESETS), help="model preset: tiny, small, paper, or tiny-bev/small-bev with the scene-grid state (default: small)")
     p.add_argument("--mode", default="wm", choices=["wm", "bc"], help="wm: world model + KL; bc: the ablation")
     p.add_argument("--steps", type=int, default=None, help="optimizer steps (default: the preset's)")
     p.add_argument("--batch-size", type=int, default=None, help="episodes per step per process (default: preset's)")

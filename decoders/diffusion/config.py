@@ -38,7 +38,11 @@ class DiffusionConfig:
     layers_per_block: int = 1
     cond_dim: int = 64  # width of the z_t tokens the UNet cross-attends to
     cond_channels: int = 4  # channels of the z_t feature map concatenated to the UNet input
-    cond_grid: int = 8  # that map is predicted on a cond_grid^2 grid, then resized to the latents
+    cond_grid: int = 8  # vector layout: that map is predicted on a cond_grid^2 grid, then resized
+    # -- scene-grid latents (spec.layout "bev"): width of the convolutional trunk over the grid;
+    # its features at each camera pixel's ground point, pooled to the latents, give the z_t map,
+    # its pooled summary the tokens, its features at each BEV pixel the BEV head's input
+    grid_channels: int = 32
     # -- clips and autoregression
     clip_frames: int = 6  # K: frames denoised together (temporal layers see these)
     context_frames: int = 2  # C: previously generated frames given clean to the next clip
@@ -56,7 +60,8 @@ class DiffusionConfig:
         "euler"  # "euler" (EDMEulerScheduler) or "dpmsolver" (EDMDPMSolverMultistepScheduler)
     )
     default_steps: int = 4
-    # -- BEV head (deterministic, on the conditioning; see model.py for why)
+    # -- BEV head (deterministic, on the conditioning; see model.py for why); vector layout only,
+    # the grid's head is sized by grid_channels
     bev_style_dim: int = 64
     bev_channels: int = 32
     # -- loss
@@ -85,6 +90,9 @@ class DiffusionConfig:
             raise ValueError(
                 f"diffusion.unet_channels must be multiples of 32, got {self.unet_channels}"
             )
+        for name in ("cond_dim", "cond_channels", "cond_grid", "grid_channels"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"diffusion.{name} must be >= 1, got {getattr(self, name)}")
         if self.clip_frames < 2:
             raise ValueError(f"diffusion.clip_frames must be >= 2, got {self.clip_frames}")
         if not 1 <= self.context_frames < self.clip_frames:

@@ -26,9 +26,17 @@ semantic map that z_t (trained with a BEV term in the ELBO) determines almost fu
 sampling it adds cost and variance for nothing; the head gives it in one pass, identical
 across sampling-step counts, and consistent with the conditioning the RGB sees.
 
+Scene-grid latents (``spec.layout == "bev"``, z the flat grid [s_t, H_{t-1}]): a convolutional
+trunk (``GridReader``) turns the grid into features; the per-frame map is those features
+sampled at each camera pixel's ground point (with the mask of pixels whose ray meets the grid),
+average-pooled to the latent grid and projected to ``cond_channels`` by a small convolution;
+the tokens come from the pooled summary of the features (sky, far field, whatever the ground
+lookup misses); the BEV head is ``AlignedBEVHead`` over the features at each BEV pixel, so BEV is
+spatially aligned with the grid. The UNet, the context route and the sampler are the same.
+
 Multi-camera: cameras are separate clips of the UNet batch, told apart by a camera
-embedding in their tokens. Shapes: rgb (B, T, NCAM, 3, H, W) in [0, 1] after ``decode``;
-bev_logits (B, T, C, Hb, Wb).
+embedding in their tokens (and, for grid latents, by their own ground-point map).
+Shapes: rgb (B, T, NCAM, 3, H, W) in [0, 1] after ``decode``; bev_logits (B, T, C, Hb, Wb).
 """
 
 from __future__ import annotations
@@ -93,6 +101,7 @@ class DiffusionDecoder(Decoder):
 
     name = "diffusion"
     joint = False
+    layouts = ("vector", "bev")
 
     def __init__(self, spec: DecoderSpec, config: DiffusionConfig) -> None:
         super().__init__(spec, config)
@@ -112,12 +121,25 @@ class DiffusionDecoder(Decoder):
         self.lat_c = int(cfg.vae.get("latent_channels", 4))
         self.lat_hw = (spec.image_height // factor, spec.image_width // factor)
         d = cfg.cond_dim
+        self.grid = None
+        if spec.layout == "bev":
+            from wmgen.decoders.grid_input import GridReader
+
+            self.grid = GridReader(spec, cfg.grid_channels)
+        # the tokens read z_t (vector) or the grid's pooled summary (bev)
+        tok_in = self.grid.summary_dim if self.grid else spec.latent_dim
         self.token = nn.Sequential(
-            nn.LayerNorm(spec.latent_dim), nn.Linear(spec.latent_dim, d), nn.SiLU(), nn.Linear(d, d)
+            nn.LayerNorm(tok_in), nn.Linear(tok_in, d), nn.SiLU(), nn.Linear(d, d)
         )
         self.frame_pos = nn.Parameter(torch.zeros(cfg.clip_frames, d))
         self.camera = nn.Parameter(torch.zeros(spec.num_cameras, d))
-        self.cond_map = nn.Linear(d, cfg.cond_channels * cfg.cond_grid**2)
+        if self.grid is None:
+            self.cond_map = nn.Linear(d, cfg.cond_channels * cfg.cond_grid**2)
+        else:  # one camera's ground-point features + mask (D + 1, h, w) -> (cond_channels, h, w)
+            g = cfg.grid_channels
+            self.cond_map = nn.Sequential(
+                nn.Conv2d(g + 1, g, 1), nn.SiLU(), nn.Conv2d(g, cfg.cond_channels, 3, padding=1)
+            )
         n = len(cfg.unet_channels)
         embed = 16  # width of each added-embedding id's sinusoidal projection
         self.unet = UNetSpatioTemporalConditionModel(
@@ -136,7 +158,12 @@ class DiffusionDecoder(Decoder):
             projection_class_embeddings_input_dim=2 * embed,
             num_frames=cfg.clip_frames,
         )
-        self.bev_head = BEVHead(spec, cfg)
+        if self.grid is None:
+            self.bev_head = BEVHead(spec, cfg)
+        else:
+            from wmgen.decoders.grid_input import AlignedBEVHead
+
+            self.bev_head = AlignedBEVHead(cfg.grid_channels, spec.bev_classes, spec.bev_size)
         weights = cfg.bev_class_weights or (1.0,) * spec.bev_classes
         if len(weights) != spec.bev_classes:
             raise ValueError(
@@ -155,6 +182,8 @@ class DiffusionDecoder(Decoder):
     def conditioning(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z (B, T, L) -> per-camera tokens (B·NCAM, T, D) (no frame position yet) and
         z_t maps (B·NCAM, T, cond_channels, h, w)."""
+        if self.grid is not None:
+            return self._grid_conditioning(z)
         b, t = z.shape[:2]
         ncam, cfg = self.spec.num_cameras, self.config
         tok = self.token(z)[:, None] + self.camera[None, :, None]  # (B, NCAM, T, D)
@@ -163,6 +192,29 @@ class DiffusionDecoder(Decoder):
         maps = self.cond_map(tok).reshape(b * ncam * t, cfg.cond_channels, g, g)
         maps = F.interpolate(maps, size=self.lat_hw, mode="bilinear", align_corners=False)
         return tok, maps.reshape(b * ncam, t, cfg.cond_channels, *self.lat_hw)
+
+    def _grid_conditioning(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Grid latents z (B, T, L) -> tokens (B·NCAM, T, D) from the pooled summary and maps
+        (B·NCAM, T, cond_channels, h, w) from each camera's ground-point features."""
+        b, t = z.shape[:2]
+        ncam, cfg = self.spec.num_cameras, self.config
+        f = self.grid.features(z)  # (B·T, G, Gh, Gw)
+        tok = self.token(self.grid.summary(f).reshape(b, t, -1))[:, None] + self.camera[None, :, None]
+        tok = tok.flatten(0, 1)  # (B·NCAM, T, D)
+        # features at every pixel's ground point, averaged over each latent cell's pixels
+        cams = F.adaptive_avg_pool2d(self.grid.at_cameras(f), self.lat_hw)  # (B·T, NCAM·(G+1), h, w)
+        # one map per camera clip, in the tokens' order: (B·NCAM·T, G+1, h, w)
+        cams = cams.reshape(b, t, ncam, -1, *self.lat_hw).transpose(1, 2).flatten(0, 2)
+        maps = self.cond_map(cams)
+        return tok, maps.reshape(b * ncam, t, cfg.cond_channels, *self.lat_hw)
+
+    def bev_logits(self, z: torch.Tensor) -> torch.Tensor:
+        """z (B, T, L) -> BEV logits (B, T, C, Hb, Wb), from the deterministic head."""
+        if self.grid is None:
+            logits = self.bev_head(z.flatten(0, 1))
+        else:
+            logits = self.bev_head(self.grid.at_bev(self.grid.features(z)))
+        return logits.reshape(*z.shape[:2], *logits.shape[1:])
 
     def network(
         self,
@@ -238,7 +290,7 @@ class DiffusionDecoder(Decoder):
         per_frame = (weight * (denoised - y) ** 2).mean(dim=(2, 3, 4))  # (N, f)
         gen = 1.0 - mask
         l_rgb = (per_frame * gen).sum() / gen.sum()
-        logits = self.bev_head(z.flatten(0, 1))  # (B·T, C, Hb, Wb)
+        logits = self.bev_logits(z).flatten(0, 1)  # (B·T, C, Hb, Wb)
         l_bev = F.cross_entropy(logits, bev.flatten(0, 1), weight=self.bev_weights)
         terms = {"rgb": cfg.rgb_weight * l_rgb, "bev": cfg.bev_weight * l_bev}
         return terms["rgb"] + terms["bev"], terms
@@ -342,10 +394,7 @@ class DiffusionDecoder(Decoder):
             raise ValueError(f"diffusion decoder: steps must be >= 1, got {steps}")
         ref = None if reference is None else self.reference_latents(reference, z.shape[0]).to(z)
         lat = self.sample_latents(z, steps, _generator(generator), ref)
-        bev = self.bev_head(z.flatten(0, 1))
-        return DecodedFrames(
-            self.render(lat, z.shape[0]), bev.reshape(*z.shape[:2], *bev.shape[1:])
-        )
+        return DecodedFrames(self.render(lat, z.shape[0]), self.bev_logits(z))
 
     @torch.no_grad()
     def decode(
@@ -410,8 +459,7 @@ class DiffusionStream:
         )  # (N, c+1, C, h, w)
         self.z_ctx, self.lat_ctx = z_clip[:, -keep:], lat[:, -keep:]
         rgb = dec.render(lat[:, -1:], z_t.shape[0]).clamp(0.0, 1.0)
-        bev = dec.bev_head(z_t)[:, None]
-        return DecodedFrames(rgb, bev)
+        return DecodedFrames(rgb, dec.bev_logits(z_new))
 
     def fork(self) -> DiffusionStream:
         other = copy.copy(self)

@@ -51,12 +51,17 @@ class StyleGANConfig:
     # checkpoints written before this field load unchanged.
     appearance_dim: int = 0
     appearance_dropout: float = 0.1
+    # Scene-grid latents (spec.layout "bev"): width of the convolutional trunk over the grid whose
+    # features the BEV head samples at each BEV pixel and the camera branch at each pixel's ground point.
+    grid_channels: int = 32
 
     def __post_init__(self) -> None:
         if self.mapping_layers < 1:
             raise ValueError(f"stylegan.mapping_layers must be >= 1, got {self.mapping_layers}")
         if self.loss_scales < 1:
             raise ValueError(f"stylegan.loss_scales must be >= 1, got {self.loss_scales}")
+        if self.grid_channels < 1:
+            raise ValueError(f"stylegan.grid_channels must be >= 1, got {self.grid_channels}")
         if self.appearance_dim < 0:
             raise ValueError(f"stylegan.appearance_dim must be >= 0 (0 = off), got {self.appearance_dim}")
         if not 0.0 <= self.appearance_dropout < 1.0:

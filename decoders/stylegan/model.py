@@ -12,6 +12,13 @@ stores the convolutions' weights at their scale instead of StyleGAN's run-time s
 With ``appearance_dim`` > 0 the mapping network also reads an appearance code pooled from
 one real reference frame of the drive (``reference``, (B, NCAM, 3, H, W) in [0, 1]): the
 weather and light that the world model's latent need not carry.
+
+Scene-grid latents (``spec.layout == "bev"``): a convolutional trunk turns the grid into
+features; the BEV head samples them at each BEV pixel's ground point (spatially aligned) and
+refines them with convolutions at the BEV's resolution; the camera branch gets them sampled at
+each pixel's ground point (the lift in reverse: the pixel's ray meets the ground) as a
+conditioning map added at every scale, while its style — the sky, the far field, the light —
+comes from the pooled trunk and the appearance code.
 """
 
 from __future__ import annotations
@@ -70,9 +77,12 @@ class StyleBlock(nn.Module):
         self.conv1 = ModulatedConv2d(cin, cout, 3, style_dim, equalized_lr=equalized_lr)
         self.conv2 = ModulatedConv2d(cout, cout, 3, style_dim, equalized_lr=equalized_lr)
 
-    def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, w: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """``extra``: a map added to the (upsampled) input, the spatial conditioning."""
         if self.upsample:
             x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        if extra is not None:
+            x = x + extra
         x = F.leaky_relu(self.conv1(x, w), 0.2)
         return F.leaky_relu(self.conv2(x, w), 0.2)
 
@@ -80,10 +90,16 @@ class StyleBlock(nn.Module):
 class SynthesisBranch(nn.Module):
     """Learned constant → image of (out_channels, height, width), with a head at every scale."""
 
-    def __init__(self, height: int, width: int, out_channels: int, style_dim: int, cfg: StyleGANConfig) -> None:
+    def __init__(self, height: int, width: int, out_channels: int, style_dim: int, cfg: StyleGANConfig,
+                 cond_channels: int = 0) -> None:
         super().__init__()
         k, h0, w0 = upsample_plan(height, width)
         chans = [max(cfg.min_channels, cfg.base_channels // 2 ** (i // 2)) for i in range(k + 1)]
+        # a spatial conditioning map (N, cond_channels, height, width), pooled to each scale and
+        # added to its input through a 1×1 convolution
+        self.cond = nn.ModuleList(
+            nn.Conv2d(cond_channels, chans[max(i - 1, 0)], 1) for i in range(k + 1)
+        ) if cond_channels else None
         self.const = nn.Parameter(torch.randn(1, chans[0], h0, w0))
         self.base = nn.Linear(style_dim, chans[0] * h0 * w0) if cfg.spatial_input else None
         self.skip = cfg.skip
@@ -98,14 +114,19 @@ class SynthesisBranch(nn.Module):
         # per-pixel output bias at the finest size, pooled for coarser heads (``data_prior``)
         self.prior = nn.Parameter(torch.zeros(1, out_channels, height, width)) if cfg.data_prior else None
 
-    def forward(self, w: torch.Tensor) -> list[torch.Tensor]:
-        """w (N, style) → outputs at every scale, coarse to fine: [(N, out, h_i, w_i)]."""
+    def forward(self, w: torch.Tensor, cond: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """w (N, style) [and the conditioning map (N, cond_channels, height, width)] → outputs at
+        every scale, coarse to fine: [(N, out, h_i, w_i)]."""
         x = self.const.expand(w.shape[0], -1, -1, -1)
         if self.base is not None:
             x = x + self.base(w).view(-1, *self.const.shape[1:])
         outs: list[torch.Tensor] = []
-        for block, head in zip(self.blocks, self.heads):
-            x = block(x, w)
+        for i, (block, head) in enumerate(zip(self.blocks, self.heads)):
+            extra = None
+            if self.cond is not None:
+                size = x.shape[-2:] if i == 0 else (2 * x.shape[-2], 2 * x.shape[-1])
+                extra = self.cond[i](cond if cond.shape[-2:] == size else F.adaptive_avg_pool2d(cond, size))
+            x = block(x, w, extra)
             y = head(x, w)
             if self.skip and outs:
                 y = y + F.interpolate(outs[-1], size=y.shape[-2:], mode="bilinear", align_corners=False)
@@ -140,6 +161,7 @@ class AppearanceEncoder(nn.Module):
 class StyleGANDecoder(Decoder):
     name = "stylegan"
     joint = True
+    layouts = ("vector", "bev")
 
     def __init__(self, spec: DecoderSpec, config: StyleGANConfig) -> None:
         super().__init__(spec, config)
@@ -148,15 +170,24 @@ class StyleGANDecoder(Decoder):
         self.appearance = AppearanceEncoder(spec.num_cameras, a) if a else None
         # the code used without a reference frame (and for ``appearance_dropout`` of training samples)
         self.unknown_appearance = nn.Parameter(torch.zeros(a)) if a else None
-        d = spec.latent_dim + a
+        self.grid = None
+        if spec.layout == "bev":
+            from wmgen.decoders.grid_input import AlignedBEVHead, GridReader
+
+            self.grid = GridReader(spec, config.grid_channels)
+        d = (self.grid.summary_dim if self.grid else spec.latent_dim) + a
         for _ in range(config.mapping_layers):
             layers += [nn.Linear(d, config.style_dim), nn.LeakyReLU(0.2)]
             d = config.style_dim
         self.mapping = nn.Sequential(*layers)
         self.rgb_branch = SynthesisBranch(
-            spec.image_height, spec.image_width, 3 * spec.num_cameras, config.style_dim, config
+            spec.image_height, spec.image_width, 3 * spec.num_cameras, config.style_dim, config,
+            cond_channels=self.grid.camera_channels if self.grid else 0,
         )
-        self.bev_branch = SynthesisBranch(spec.bev_size, spec.bev_size, spec.bev_classes, config.style_dim, config)
+        if self.grid:
+            self.bev_branch = AlignedBEVHead(config.grid_channels, spec.bev_classes, spec.bev_size, config.data_prior)
+        else:
+            self.bev_branch = SynthesisBranch(spec.bev_size, spec.bev_size, spec.bev_classes, config.style_dim, config)
         weights = config.bev_class_weights or (1.0,) * spec.bev_classes
         if len(weights) != spec.bev_classes:
             raise ValueError(
@@ -185,12 +216,13 @@ class StyleGANDecoder(Decoder):
             raise ValueError(f"init_from_data: BEV frequencies {tuple(bev_freq.shape)} do not match the decoder's "
                              f"{(s.bev_classes, s.bev_size, s.bev_size)}")
         bev_target = bev_freq.clamp_min(1e-3).log()[None]
-        # the heads' output at init is not zero: measure it on styles of random latents
+        # the heads' output at init is not zero: measure it on random latents
         z = torch.randn(64, 1, s.latent_dim, generator=torch.Generator().manual_seed(0))
-        w = self.styles(z.to(self.rgb_branch.prior.device))
-        for branch, target in ((self.rgb_branch, rgb_target), (self.bev_branch, bev_target)):
+        for branch in (self.rgb_branch, self.bev_branch):
             branch.prior.zero_()
-            branch.prior.copy_(target.to(branch.prior) - branch(w)[-1].mean(0, keepdim=True))
+        rgb, bev = self.multiscale(z.to(self.rgb_branch.prior.device))
+        for branch, target, out in ((self.rgb_branch, rgb_target, rgb[-1]), (self.bev_branch, bev_target, bev[-1])):
+            branch.prior.copy_(target.to(branch.prior) - out.mean(0, keepdim=True))
         return True
 
     def appearance_code(
@@ -215,9 +247,10 @@ class StyleGANDecoder(Decoder):
         self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None,
         dropout: bool = False,
     ) -> torch.Tensor:
-        """z (B, T, L) [and the reference frames (B, NCAM, 3, H, W)] → styles w (B·T, style_dim)."""
+        """z (B, T, L) [and the reference frames (B, NCAM, 3, H, W)] → styles w (B·T, style_dim);
+        for grid latents z is the pooled summary of the grid's features (B·T, 2D)."""
         b, t = z.shape[:2]
-        x = z.flatten(0, 1)
+        x = z.flatten(0, 1) if z.ndim == 3 else z
         if self.appearance is not None:
             code = self.appearance_code(reference, b, generator, dropout)  # (B, A), the same for every frame
             x = torch.cat([x, code[:, None].expand(b, t, -1).flatten(0, 1)], dim=-1)
@@ -227,9 +260,15 @@ class StyleGANDecoder(Decoder):
         self, z: torch.Tensor, reference: torch.Tensor | None = None, generator: torch.Generator | None = None,
         dropout: bool = False,
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """z (B, T, L) → ([rgb (B·T, NCAM·3, h, w)], [bev logits (B·T, C, h, w)]) coarse to fine."""
-        w = self.styles(z, reference, generator, dropout)  # (B·T, style)
-        return self.rgb_branch(w), self.bev_branch(w)
+        """z (B, T, L) → ([rgb (B·T, NCAM·3, h, w)], [bev logits (B·T, C, h, w)]) coarse to fine
+        (grid latents: one BEV scale, the aligned head's)."""
+        if self.grid is None:
+            w = self.styles(z, reference, generator, dropout)  # (B·T, style)
+            return self.rgb_branch(w), self.bev_branch(w)
+        f = self.grid.features(z)  # (B·T, D, Gh, Gw)
+        b, t = z.shape[:2]
+        w = self.styles(self.grid.summary(f).reshape(b, t, -1), reference, generator, dropout)
+        return self.rgb_branch(w, self.grid.at_cameras(f)), [self.bev_branch(self.grid.at_bev(f))]
 
     def forward(self, z: torch.Tensor, reference: torch.Tensor | None = None) -> DecodedFrames:
         b, t = z.shape[:2]
@@ -266,14 +305,15 @@ class StyleGANDecoder(Decoder):
         l_rgb = z.new_zeros(())
         l_bev = z.new_zeros(())
         n = min(cfg.loss_scales, len(rgb_outs), len(bev_outs))
-        for i in range(1, n + 1):
-            weight = cfg.scale_decay ** (i - 1)
-            pr, pb = rgb_outs[-i], bev_outs[-i]
+        n_rgb, n_bev = (min(cfg.loss_scales, len(rgb_outs)), min(cfg.loss_scales, len(bev_outs))) if self.grid else (n, n)
+        for i in range(1, n_rgb + 1):
+            pr = rgb_outs[-i]
             tr = rgb_target if pr.shape[-2:] == rgb_target.shape[-2:] else F.adaptive_avg_pool2d(rgb_target, pr.shape[-2:])
-            tb = bev_target
+            l_rgb = l_rgb + cfg.scale_decay ** (i - 1) * F.mse_loss(pr, tr)
+        for i in range(1, n_bev + 1):
+            pb, tb = bev_outs[-i], bev_target
             if pb.shape[-2:] != tb.shape[-2:]:
                 tb = F.interpolate(tb[:, None].float(), size=pb.shape[-2:], mode="nearest")[:, 0].long()
-            l_rgb = l_rgb + weight * F.mse_loss(pr, tr)
-            l_bev = l_bev + weight * F.cross_entropy(pb, tb, weight=self.bev_weights)
+            l_bev = l_bev + cfg.scale_decay ** (i - 1) * F.cross_entropy(pb, tb, weight=self.bev_weights)
         terms = {"rgb": cfg.rgb_weight * l_rgb, "bev": cfg.bev_weight * l_bev}
         return terms["rgb"] + terms["bev"], terms

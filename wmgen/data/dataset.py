@@ -7,7 +7,7 @@ alone; HDF5 files are opened lazily, once per process, on first access, so the
 dataset works with ``DataLoader(num_workers=N)`` (fork or spawn): no handle exists
 before the workers start.
 
-One item (T = window, NCAM cameras, H×W camera images, Hb×Wb BEV):
+One item (T = window, NCAM cameras, H×W camera images, Hb×Wb BEV, B range beams):
 
 ==============  =========================  ========  ==========================================
 key             shape                      dtype     values
@@ -22,6 +22,12 @@ applied_action  (T, 2)                     float32   the action applied: the exp
 ego_motion      (T, 6)                     float32   pose of frame t in frame t-1's ego frame:
                                                      dx, dy, dz [m], droll, dpitch, dyaw [rad];
                                                      zero at the drive's first frame
+range           (T, B)                     float32   range scan [m], beam i at bearing 2π·i/B
+                                                     counter-clockwise from ego-forward;
+                                                     max_range_m = no return. Only in datasets
+                                                     recorded with a range sensor
+range_rate      (T, B)                     float32   radial velocity of each return relative to
+                                                     the ego [m/s], + = moving away; 0 = no return
 intrinsics      (NCAM, 3, 3)               float32   pinhole K [px]
 extrinsics      (NCAM, 4, 4)               float32   camera-to-ego transform T_E_C [m]
 drive_index     ()                         int64     the drive's index in the collection plan
@@ -46,6 +52,7 @@ from torch.utils.data import Dataset
 from wmgen.data.format import MANIFEST_NAME, CorruptDataError, drive_key, file_sha256, validate_shard
 from wmgen.data.info import foreign_files
 from wmgen.data.manifest import Manifest
+from wmgen.sim.drive import OPTIONAL_FIELDS
 
 _READ_FIELDS = ("rgb", "bev", "route", "speed", "action", "applied_action", "ego_motion")
 
@@ -136,6 +143,7 @@ class EpisodeWindowDataset(Dataset):
         self._drive_frames = {int(d["index"]): int(d["frames"]) for d in self.drives}
         self._handles: dict[int, h5py.File] = {}
         self._constants: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._optional: dict[int, tuple[str, ...]] = {}  # drive -> the OPTIONAL_FIELDS it holds
         self._pid: int | None = None
 
     def __len__(self) -> int:
@@ -143,7 +151,7 @@ class EpisodeWindowDataset(Dataset):
 
     def _group(self, shard: int, drive: int) -> h5py.Group:
         if self._pid != os.getpid():  # first use in this process (or a fork inherited stale state)
-            self._handles, self._constants, self._pid = {}, {}, os.getpid()
+            self._handles, self._constants, self._optional, self._pid = {}, {}, {}, os.getpid()
         f = self._handles.get(shard)
         if f is None:
             f = self._handles[shard] = h5py.File(self._files_by_shard[shard], "r", locking=False)
@@ -154,7 +162,9 @@ class EpisodeWindowDataset(Dataset):
         try:
             g = self._group(shard, drive)
             s = slice(start, start + self.window)
-            raw = {name: g[name][s] for name in _READ_FIELDS}
+            if drive not in self._optional:
+                self._optional[drive] = tuple(name for name in OPTIONAL_FIELDS if name in g)
+            raw = {name: g[name][s] for name in (*_READ_FIELDS, *self._optional[drive])}
             if drive not in self._constants:
                 c = g["constants"]
                 self._constants[drive] = (
@@ -170,7 +180,7 @@ class EpisodeWindowDataset(Dataset):
         # Conversions in numpy: torch's elementwise kernels on such small tensors cost ~100x more.
         rgb = raw["rgb"].transpose(0, 1, 4, 2, 3)  # (T, NCAM, H, W, 3) -> (T, NCAM, 3, H, W)
         rgb = np.multiply(rgb, np.float32(1.0 / 255.0), dtype=np.float32, order="C")
-        return {
+        item = {
             "rgb": torch.from_numpy(rgb),
             "bev": torch.from_numpy(raw["bev"].astype(np.int64)),  # (T, Hb, Wb)
             "route": torch.from_numpy(raw["route"][:, None].astype(np.float32)),  # (T, 1, Hb, Wb)
@@ -183,6 +193,9 @@ class EpisodeWindowDataset(Dataset):
             "drive_index": torch.tensor(drive, dtype=torch.int64),
             "start": torch.tensor(start, dtype=torch.int64),
         }
+        for name in self._optional[drive]:  # range, range_rate: (T, B)
+            item[name] = torch.from_numpy(raw[name].astype(np.float32))
+        return item
 
     def reference_frames(self, indices: Iterable[int], seed: int) -> torch.Tensor:
         """One camera frame of each window's drive, at a random time of the whole drive (not only
@@ -205,7 +218,7 @@ class EpisodeWindowDataset(Dataset):
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()  # h5py handles do not pickle (spawned DataLoader workers)
-        state.update(_handles={}, _constants={}, _pid=None)
+        state.update(_handles={}, _constants={}, _optional={}, _pid=None)
         return state
 
     def __del__(self) -> None:

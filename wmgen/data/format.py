@@ -22,7 +22,14 @@ Shard file (plain HDF5: h5py, h5dump, HDFView and friends read it)::
         bev, route      (T, Hb, Wb)        uint8   chunks of 4 frames, gzip level 1
         speed, action, applied_action, disturbed, ego_motion, ego_pose, crashed, on_road,
         reward          (T, ...) as in wmgen.sim.drive.ARRAY_FIELDS, chunks of 256 frames, gzip 1
+        range, range_rate  (T, beams) float32 [m], [m/s]: the range scan, only where
+                        sensor_config has a "range" sensor (wmgen.sim.drive.OPTIONAL_FIELDS; a
+                        drive holds both or neither, and so do all drives of a shard), chunks of
+                        256 frames, gzip 1
         constants/intrinsics (NCAM, 3, 3) float32, constants/extrinsics (NCAM, 4, 4) float32
+
+Optional fields keep format version 1 readable both ways: a shard without them is what wmgen
+wrote before the range sensor existed, and readers that do not know them skip them.
 
 Field meanings and units: ``docs/dev/CONTRACTS.md``. A drive is stored whole; readers
 slice windows out of it. Writing is deterministic: the same drives give byte-identical
@@ -44,7 +51,7 @@ import numpy as np
 
 from wmgen.fileio import file_sha256, fsync_path  # noqa: F401  (file_sha256 is part of this module's API)
 from wmgen.sim.config import BEV_CLASSES, SensorConfig
-from wmgen.sim.drive import ARRAY_FIELDS, DriveRecord
+from wmgen.sim.drive import ARRAY_FIELDS, OPTIONAL_FIELDS, DriveRecord
 
 FORMAT_NAME = "wmgen-episodes"
 FORMAT_VERSION = 1
@@ -89,6 +96,12 @@ def _sensor_dict(sensors: SensorConfig | Mapping | None) -> dict | None:
     if sensors is None or isinstance(sensors, Mapping):
         return None if sensors is None else json.loads(json.dumps(sensors))
     return json.loads(json.dumps(sensors.to_dict()))  # tuples -> lists, as stored
+
+
+def _without_absent_range(sensors: dict) -> dict:
+    """``sensors`` with ``"range": None`` dropped: dicts written before the range sensor existed
+    lack the key and mean the same."""
+    return {k: v for k, v in sensors.items() if not (k == "range" and v is None)}
 
 
 _fsync_path = fsync_path
@@ -139,7 +152,8 @@ class ShardWriter:
             g.attrs[key] = value
         g.attrs["drive_index"] = int(drive_index)
         g.attrs["bev_class_counts"] = _bev_counts(np.asarray(record.arrays["bev"]))
-        for name, (dtype, _) in ARRAY_FIELDS.items():
+        optional = self._optional_fields(drive_index, record)
+        for name, (dtype, _) in {**ARRAY_FIELDS, **optional}.items():
             data = np.asarray(record.arrays[name], dtype=dtype)
             rows = 1 if name == "rgb" else 4 if data.ndim >= 3 else 256
             chunks = (min(rows, data.shape[0]),) + data.shape[1:]
@@ -149,6 +163,21 @@ class ShardWriter:
             c.create_dataset(name, data=np.asarray(record.constants[name], dtype=dtype))
         self.num_drives += 1
         self.num_frames += record.steps
+
+    def _optional_fields(self, drive_index: int, record: DriveRecord) -> dict:
+        """The ``OPTIONAL_FIELDS`` in ``record``: all or none, and only if its sensors have them."""
+        present = {name: spec for name, spec in OPTIONAL_FIELDS.items() if name in record.arrays}
+        if present and len(present) != len(OPTIONAL_FIELDS):
+            raise ValueError(
+                f"drive {drive_index}: holds {sorted(present)} of the range fields "
+                f"{sorted(OPTIONAL_FIELDS)}; record all of them or none"
+            )
+        if present and (self.sensor_config or {}).get("range") is None:
+            raise ValueError(
+                f"drive {drive_index}: holds range fields but the shard's sensor_config has no "
+                "range sensor; record the drive with the sensor config of this shard"
+            )
+        return present
 
     def __exit__(self, exc_type, exc, tb) -> None:
         f, self._file = self._file, None
@@ -241,7 +270,8 @@ def list_drives(path: str | os.PathLike) -> list[int]:
 
 
 def read_drive(source, drive_index: int, fields: Iterable[str] | None = None) -> DriveRecord:
-    """Read one drive from a shard path (or open ``h5py.File``) back into a ``DriveRecord``."""
+    """Read one drive from a shard path (or open ``h5py.File``) back into a ``DriveRecord``
+    (``fields`` None: every field, the optional ones the drive holds included)."""
     if not isinstance(source, h5py.File):
         with open_shard(source) as f:
             return read_drive(f, drive_index, fields)
@@ -251,7 +281,10 @@ def read_drive(source, drive_index: int, fields: Iterable[str] | None = None) ->
             f"{source.filename}: drive {key} not found (drives: {list(source['drives'])})"
         )
     g = source["drives"][key]
-    names = list(ARRAY_FIELDS) if fields is None else list(fields)
+    if fields is None:
+        names = list(ARRAY_FIELDS) + [n for n in OPTIONAL_FIELDS if n in g]
+    else:
+        names = list(fields)
     attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
     arrays = {name: g[name][()] for name in names}
     constants = {name: g["constants"][name][()] for name in CONSTANT_FIELDS}
@@ -262,7 +295,10 @@ def _expected_shapes(sensors: dict, ncam: int) -> dict[str, tuple[int, ...]]:
     cam, b = sensors["cameras"][0], sensors["bev"]["size"]
     trailing = {"rgb": (ncam, cam["height"], cam["width"], 3), "bev": (b, b), "route": (b, b)}
     trailing.update(action=(2,), applied_action=(2,), ego_motion=(6,), ego_pose=(3,))
-    return {name: trailing.get(name, ()) for name in ARRAY_FIELDS}
+    scan = sensors.get("range")
+    if scan is not None:
+        trailing.update(range=(scan["beams"],), range_rate=(scan["beams"],))
+    return {name: trailing.get(name, ()) for name in (*ARRAY_FIELDS, *OPTIONAL_FIELDS)}
 
 
 def validate_shard(
@@ -311,7 +347,7 @@ def _validate_open_shard(f, path, expected, expected_drives, check_values) -> li
     except (KeyError, ValueError, TypeError):
         return problems + [f"{path}: file attr 'sensor_config' missing or not JSON; {_FIX}"]
     sensors = expected if expected is not None else stored
-    if stored != sensors:
+    if _without_absent_range(stored) != _without_absent_range(sensors):
         problems.append(
             f"{path}: sensor_config {stored} differs from the expected {sensors}; "
             "the shard belongs to another collection: move it out of the dataset"
@@ -327,12 +363,22 @@ def _validate_open_shard(f, path, expected, expected_drives, check_values) -> li
     shapes = _expected_shapes(sensors, ncam)
     for key in present:
         problems += _validate_drive(
-            f["drives"][key], f"{path}: drive {key}", shapes, ncam, check_values
+            f["drives"][key], f"{path}: drive {key}", shapes, ncam, check_values,
+            sensors.get("range"),
+        )
+    with_scan = [key for key in present if "range" in f["drives"][key]]
+    if with_scan and len(with_scan) != len(present):
+        problems.append(
+            f"{path}: drives {with_scan} hold the range scan, drives "
+            f"{sorted(set(present) - set(with_scan))} do not; a shard's drives hold it all or "
+            f"none: {_FIX}"
         )
     return problems
 
 
-def _validate_drive(g, where: str, shapes: dict, ncam: int, check_values: bool) -> list[str]:
+def _validate_drive(
+    g, where: str, shapes: dict, ncam: int, check_values: bool, scan: dict | None = None
+) -> list[str]:
     problems = [f"{where}: attr {a!r} missing; {_FIX}" for a in DRIVE_ATTRS if a not in g.attrs]
     steps = int(g.attrs["steps"]) if "steps" in g.attrs else None
     lengths = {}
@@ -366,6 +412,7 @@ def _validate_drive(g, where: str, shapes: dict, ncam: int, check_values: bool) 
                 problems.append(
                     f"{where}: field {name!r} has value {top}, expected classes 0..{limit}; {_FIX}"
                 )
+    problems += _validate_optional(g, where, shapes, check_values, scan, lengths)
     if len(set(lengths.values())) > 1:
         problems.append(f"{where}: fields disagree on T (frames): {lengths}; {_FIX}")
     elif lengths and steps is not None and steps != next(iter(lengths.values())):
@@ -384,5 +431,52 @@ def _validate_drive(g, where: str, shapes: dict, ncam: int, check_values: bool) 
             problems.append(
                 f"{where}: constant {full!r} is {g[full].dtype} {g[full].shape}, "
                 f"expected {dtype} {(ncam,) + trailing}; {_FIX}"
+            )
+    return problems
+
+
+def _validate_optional(
+    g, where: str, shapes: dict, check_values: bool, scan: dict | None, lengths: dict
+) -> list[str]:
+    """Problems of the optional per-frame fields (the range scan) a drive holds; records their T
+    in ``lengths``. A drive may lack them (one recorded without the sensor), not hold only some."""
+    held = [name for name in OPTIONAL_FIELDS if name in g]
+    if not held:
+        return []
+    if scan is None:
+        return [
+            f"{where}: holds {held} but the sensor_config has no range sensor; the shard belongs "
+            "to another collection: move it out of the dataset"
+        ]
+    beams = scan["beams"]
+    problems = [
+        f"{where}: field {name!r} missing (the drive holds {held}; expected {dtype} (T, {beams})); "
+        + _FIX
+        for name, (dtype, _) in OPTIONAL_FIELDS.items()
+        if name not in held
+    ]
+    for name in held:
+        d, dtype = g[name], OPTIONAL_FIELDS[name][0]
+        is_array = isinstance(d, h5py.Dataset)
+        if not is_array or d.dtype != np.dtype(dtype) or d.ndim == 0 or d.shape[1:] != shapes[name]:
+            what = f"{d.dtype} {d.shape}" if is_array else "a group"
+            problems.append(
+                f"{where}: field {name!r} is {what}, expected {dtype} (T, {beams}) from the sensor "
+                f"config; {_FIX}"
+            )
+            continue
+        lengths[name] = d.shape[0]
+        if not check_values:
+            continue
+        try:
+            values = d[()]
+        except Exception as err:  # corrupt compressed chunk
+            problems.append(f"{where}: field {name!r} cannot be read ({err}); {_FIX}")
+            continue
+        low, high = (0, np.float32(scan["max_range_m"])) if name == "range" else (-np.inf, np.inf)
+        inside = values.min(initial=low) >= low and values.max(initial=low) <= high
+        if not (np.isfinite(values).all() and inside):
+            problems.append(
+                f"{where}: field {name!r} has values outside [{low}, {high}] or not finite; {_FIX}"
             )
     return problems

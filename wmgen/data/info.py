@@ -72,6 +72,7 @@ def format_info(info: dict) -> str:
     """A human-readable summary of ``dataset_info``'s result."""
     cam = info["sensor_config"]["cameras"]
     bev = info["sensor_config"]["bev"]
+    scan = info["sensor_config"].get("range")  # absent in datasets collected before the range sensor
     state = "complete" if info["complete"] else "INCOMPLETE (run `wmgen collect ... --resume`)"
     lines = [
         f"dataset {info['dir']}  (format v{info['format_version']}, "
@@ -81,7 +82,8 @@ def format_info(info: dict) -> str:
         f"frames {info['frames']}   {info['bytes'] / 1e6:.1f} MB",
         f"  sensors {len(cam)} camera(s) {', '.join(c['name'] for c in cam)} "
         f"{cam[0]['width']}x{cam[0]['height']}; "
-        f"BEV {bev['size']}x{bev['size']} at {bev['resolution']} m/px",
+        f"BEV {bev['size']}x{bev['size']} at {bev['resolution']} m/px"
+        + ("" if not scan else f"; range scan {scan['beams']} beams to {scan['max_range_m']:g} m"),
         f"  crashed drives {info['crashed_drives']}   off-road drives {info['off_road_drives']}",
         "  scenario        drives   frames",
     ]
@@ -286,7 +288,12 @@ def _infer_args(shard_meta: list[dict]) -> dict | None:
 
     sensors = shard_meta[0]["sensors"]
     target = shard_meta[0]["collection_id"]
-    presets = [n for n, c in SENSOR_PRESETS.items() if json.loads(json.dumps(c.to_dict())) == sensors]
+
+    def as_stored(config) -> dict:  # shards written before the range sensor existed have no "range" key
+        d = json.loads(json.dumps(config.to_dict()))
+        return d if "range" in sensors else {k: v for k, v in d.items() if k != "range"}
+
+    presets = [n for n, c in SENSOR_PRESETS.items() if as_stored(c) == sensors]
     drives = sorted((d for m in shard_meta for d in m["drives"]), key=lambda d: d["index"])
     seeds = {(d["seed"] - d["index"]) // SEED_STRIDE for d in drives}
     steps = {d["steps"] for d in drives}

@@ -1,10 +1,11 @@
 """``manifest.json``: the index of a dataset directory, written atomically.
 
 It holds the format and wmgen versions, package versions, the sensor config
-(``SensorConfig.to_dict()``), the collect arguments, the plan (one entry per drive:
-index, shard, scenario, seed, appearance, steps, disturbances), every finished shard
-(file, per-drive summaries with frame counts, crash flags and BEV class counts, bytes,
-sha256), totals, class names and the appearance split. Readers plan from it alone,
+(``SensorConfig.to_dict()``: cameras, BEV and the optional range scan; manifests written
+before the scan existed have no ``"range"`` key, read as none), the collect arguments, the
+plan (one entry per drive: index, shard, scenario, seed, appearance, steps, disturbances),
+every finished shard (file, per-drive summaries with frame counts, crash flags and BEV class
+counts, bytes, sha256), totals, class names and the appearance split. Readers plan from it alone,
 without opening shards. One line per plan entry and per shard keeps it diffable.
 """
 

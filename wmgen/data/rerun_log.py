@@ -2,7 +2,9 @@
 
 Per drive (entity ``drives/<NNNNNN>/...``, on the ``frame`` timeline = frame index
 within the drive): every camera image, the colourised BEV with the route overlaid,
-the route raster, and speed / expert actions / reward as scalars. Open the result
+the route raster, speed / expert actions / reward as scalars, and, for drives recorded
+with a range sensor, the scan's returns as 3-D points in the ego frame (``.../range``,
+metres, x forward, y left, z up; beams without a return are left out). Open the result
 with ``rerun <file>.rrd``.
 
 Nothing here starts the rerun viewer or contacts the network: the SDK only writes
@@ -20,7 +22,8 @@ import numpy as np
 
 from wmgen.data.format import open_shard, read_drive
 from wmgen.data.manifest import Manifest
-from wmgen.sim.config import BEV_CLASSES
+from wmgen.sim.config import BEV_CLASSES, RangeSensorConfig, SensorConfig
+from wmgen.sim.range_sensor import scan_points
 
 
 def colourise_bev(bev: np.ndarray, route: np.ndarray | None = None) -> np.ndarray:
@@ -61,19 +64,20 @@ def log_dataset_to_rerun(
         )
     if max_drives is not None:
         chosen = chosen[:max_drives]
+    scan = SensorConfig.from_dict(manifest.sensor_config).range
     rrd_path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("wmgen_dataset", recording_id=f"{root.resolve()}")
     rec.save(str(rrd_path))
     for index in chosen:
         with open_shard(root / where[index]) as f:
             record = read_drive(f, index)
-        _log_drive(rec, rr, index, record, max_frames)
+        _log_drive(rec, rr, index, record, max_frames, scan)
     rec.flush()
     rec.disconnect()
     return rrd_path
 
 
-def _log_drive(rec, rr, index: int, record, max_frames: int | None) -> None:
+def _log_drive(rec, rr, index: int, record, max_frames: int | None, scan: RangeSensorConfig | None = None) -> None:
     a = record.arrays
     base = f"drives/{index:06d}"
     cameras = json.loads(record.attrs.get("camera_names", "[]")) or [
@@ -101,3 +105,5 @@ def _log_drive(rec, rr, index: int, record, max_frames: int | None) -> None:
         rec.log(f"{base}/action/acceleration", rr.Scalars(float(a["action"][t, 1])))
         rec.log(f"{base}/applied_action/steering", rr.Scalars(float(a["applied_action"][t, 0])))
         rec.log(f"{base}/reward", rr.Scalars(float(a["reward"][t])))
+        if scan is not None and "range" in a:
+            rec.log(f"{base}/range", rr.Points3D(scan_points(scan, a["range"][t]).astype(np.float32), radii=0.3))

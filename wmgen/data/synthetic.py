@@ -49,6 +49,9 @@ def synthetic_drive(spec: DriveSpec, sensors: SensorConfig) -> DriveRecord:
         "reward": rng.uniform(0, 1, t).astype(np.float32),
     }
     arrays["ego_motion"][0] = 0.0
+    if sensors.range is not None:  # drawn last, so the other arrays keep their values
+        arrays["range"] = rng.uniform(0, sensors.range.max_range_m, (t, sensors.range.beams)).astype(np.float32)
+        arrays["range_rate"] = rng.normal(0, 5, (t, sensors.range.beams)).astype(np.float32)
     attrs = {
         "scenario": spec.scenario,
         "seed": int(spec.seed),

@@ -73,6 +73,8 @@ class ModelAgent:
             self.state, rgb, self.prev_rgb if self.prev_rgb is not None else rgb,
             self._tensor(obs["route"])[None, None], torch.tensor([[scene.speed]], dtype=torch.float32),
             self._tensor(motion)[None], self.intrinsics, self.extrinsics,
+            range_scan=self._tensor(obs["range"])[None] if "range" in obs else None,
+            range_rate=self._tensor(obs["range_rate"])[None] if "range_rate" in obs else None,
         )
         self.prev_rgb, self.prev_pose = rgb, pose
         return action[0].numpy().astype(np.float32)

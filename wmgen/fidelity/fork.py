@@ -140,7 +140,8 @@ class ImaginationScorer:
                 def later(i: int, proposed: torch.Tensor) -> torch.Tensor:
                     return script(i + 1, proposed)
 
-            state = LatentState(model.rssm.history(h_prev, s0, p0), s0, p0)
+            speed = None if rollout.speeds is None else rollout.speeds[:, -1]
+            state = LatentState(model.history_step(h_prev, s0, p0), s0, p0, speed)
             r = model.imagine(state, k, actions=later)
             z0 = torch.cat([s0, h_prev], -1)[:, None]  # the last real frame's posterior latent
             latents = torch.cat([z0, r.latents], 1)  # (1, K+1, L)

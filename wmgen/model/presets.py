@@ -4,6 +4,9 @@
 ``small`` — trains on a 2-core CPU in under an hour.
 ``paper`` — the paper's scale: DINOv2 ViT-S/14 featurizer, 512-d o_t and s_t,
             224×224 camera, 192×192 BEV; for GPUs.
+``tiny-bev``, ``small-bev`` — the same encoders with the scene-grid state
+            (``latent="bev"``): cameras and the range scan lifted into an ego-centred grid
+            that the ego's motion warps (``wmgen.model.grid_rssm``).
 
 The sensor geometry (cameras, image and BEV sizes) comes from the dataset the
 model trains on, so a preset is combined with the dataset's ``SensorConfig``.
@@ -14,6 +17,7 @@ from __future__ import annotations
 from dataclasses import fields, is_dataclass, replace
 
 from wmgen.model.encoder import EncoderConfig
+from wmgen.model.grid import GridConfig
 from wmgen.model.policy import PolicyConfig
 from wmgen.model.rssm import RSSMConfig
 from wmgen.model.vit import ViTConfig
@@ -62,6 +66,20 @@ MODEL_PRESETS: dict[str, WorldModelConfig] = {
         image_size=224, bev_size=192,
     ),
 }
+# The grid's KL is a per-cell mean (the reconstruction terms are per-pixel means), so it keeps the
+# paper's weight and gradient paths; the posterior's side is a tenth of the prior's.
+MODEL_PRESETS["tiny-bev"] = replace(
+    MODEL_PRESETS["tiny"], latent="bev",
+    grid=GridConfig(cell_m=4.0, ahead_m=32.0, behind_m=8.0, side_m=16.0, state_channels=4, history_channels=8,
+                    hidden_channels=8, feature_channels=8, heights=(0.5, 1.5), policy_channels=4),
+    decoder_config={"style_dim": 32, "base_channels": 32, "min_channels": 16, "grid_channels": 8},
+)
+MODEL_PRESETS["small-bev"] = replace(
+    MODEL_PRESETS["small"], latent="bev", grid=GridConfig(),
+    loss=LossConfig(decode_frames=4, action_weight=10.0, kl_weight=1.0, kl_dyn=0.5, kl_rep=0.1, free_nats=0.5),
+    decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16, "grid_channels": 32,
+                    "skip": True, "equalized_lr": False, "data_prior": True, "appearance_dim": 8},
+)
 
 
 def model_preset(name: str, sensors: SensorConfig | None = None, **overrides) -> WorldModelConfig:
@@ -82,11 +100,21 @@ def model_preset(name: str, sensors: SensorConfig | None = None, **overrides) ->
                 f"collect with a matching --preset"
             )
         vit = replace(cfg.encoder.vit, image_size=cam.width)
+        scan = getattr(sensors, "range", None)
         cfg = replace(
             cfg, encoder=replace(cfg.encoder, vit=vit), num_cameras=len(sensors.cameras),
             image_size=cam.width, bev_size=sensors.bev.size, bev_classes=len(BEV_CLASSES),
+            bev_resolution=sensors.bev.resolution, bev_ego_row=sensors.bev.ego_row,
+            cameras=camera_rig(sensors),
+            range_beams=scan.beams if scan is not None else 0,
+            range_max_m=scan.max_range_m if scan is not None else 100.0,
         )
     return apply_overrides(cfg, overrides)
+
+
+def camera_rig(sensors: SensorConfig) -> list[dict]:
+    """Each camera's pinhole K and camera-to-ego T_E_C as nested lists (``WorldModelConfig.cameras``)."""
+    return [{"intrinsics": c.intrinsics().tolist(), "extrinsics": c.extrinsics().tolist()} for c in sensors.cameras]
 
 
 def apply_overrides(cfg, overrides: dict):

@@ -31,10 +31,12 @@ from torch import nn
 from wmgen.decoders.base import DecodedFrames, DecoderSpec, accepts
 from wmgen.decoders.registry import build_decoder
 from wmgen.model.encoder import EncoderConfig, PerceptionEncoder
+from wmgen.model.grid import GridConfig, bicycle, planar_motion
 from wmgen.model.policy import DrivingPolicy, PolicyConfig
 from wmgen.model.rssm import RSSM, Gaussian, RSSMConfig, gaussian_kl
 
 MODES = ("wm", "bc")
+LATENTS = ("vector", "bev")
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,10 @@ class WorldModelConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     mode: str = "wm"  # "wm": world model + KL; "bc": the paper's ablation
+    # "vector": the paper's flat state s_t, H_t; "bev": an ego-centred grid of cells that the
+    # cameras and the range scan are lifted into and the ego's motion warps (wmgen.model.grid_rssm)
+    latent: str = "vector"
+    grid: GridConfig = field(default_factory=GridConfig)  # the grid's extent and widths (latent "bev")
     switch_prob: float = 0.15  # p of continuing from the prior sample (MILE: 0.15)
     decoder: str = "stylegan"  # the jointly trained decoder
     decoder_config: dict = field(default_factory=dict)
@@ -130,17 +136,39 @@ class WorldModelConfig:
     image_size: int = 64
     bev_size: int = 64
     bev_classes: int = 5
+    bev_resolution: float = 0.5  # m per BEV pixel
+    bev_ego_row: float = 0.75  # the ego's row in the BEV as a fraction of its height
+    # per camera {"intrinsics": 3x3, "extrinsics": 4x4 camera-to-ego}: the grid decoders' ground lookup
+    cameras: list = field(default_factory=list)
+    range_beams: int = 0  # beams of the dataset's 360° range scan (0 = none); only the grid layout reads it
+    range_max_m: float = 100.0
 
     def __post_init__(self) -> None:
         check_field_types(self, "model")
         if self.mode not in MODES:
             raise ValueError(f"model.mode must be one of {MODES}, got {self.mode!r}")
+        if self.latent not in LATENTS:
+            raise ValueError(f"model.latent must be one of {LATENTS}, got {self.latent!r}")
         if not 0.0 <= self.switch_prob <= 1.0:
             raise ValueError(f"model.switch_prob must be in [0, 1], got {self.switch_prob}")
+        if self.latent == "bev" and self.loss.recover_weight > 0:
+            raise ValueError("loss.recover_weight > 0 (imagined pushes) needs model.latent = \"vector\"")
 
     @property
     def latent_dim(self) -> int:
+        """L: the flat size of [s_t, H_t-1] (for the grid, channels × cells)."""
+        if self.latent == "bev":
+            g = self.grid
+            return (g.state_channels + g.history_channels) * g.cells
         return self.rssm.state_dim + self.rssm.history_dim
+
+    @property
+    def state_dim(self) -> int:
+        return self.grid.state_channels * self.grid.cells if self.latent == "bev" else self.rssm.state_dim
+
+    @property
+    def history_dim(self) -> int:
+        return self.grid.history_channels * self.grid.cells if self.latent == "bev" else self.rssm.history_dim
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -156,11 +184,12 @@ class WorldModelConfig:
 OPTIONAL_FIELDS = frozenset({
     "encoder.scene_queries", "rssm.init_std", "loss.policy_kl_grad", "loss.history_kl_grad",
     "loss.kl_applied", "loss.recover_weight", "loss.recover_horizon", "loss.recover_push",
-    "loss.recover_push_frames",
+    "loss.recover_push_frames", "latent", "grid", "bev_resolution", "bev_ego_row", "cameras",
+    "range_beams", "range_max_m",
 })
 """Fields added after the first checkpoints were written: when a config.json lacks one, its
 default reproduces what that older wmgen did. Any other missing field is an error."""
-_NON_NEGATIVE_INTS = frozenset({"extra_dim"})  # every other int field of the model is a size >= 1
+_NON_NEGATIVE_INTS = frozenset({"extra_dim", "range_beams"})  # every other int field of the model is a size >= 1
 
 
 def _type_name(hint) -> str:
@@ -277,17 +306,21 @@ def _from_dict(cls, d, where: str):
 
 @dataclass
 class LatentState:
-    """What carries over between steps: H_t, s_t, and the last action a_t (B, ·)."""
+    """What carries over between steps: H_t, s_t, the last action a_t (B, ·), and for the grid
+    layout the ego's speed v_t (B, 1), which the bicycle model needs to move the grid."""
 
     history: torch.Tensor  # (B, Hd)
     state: torch.Tensor  # (B, S)
     action: torch.Tensor  # (B, 2)
+    speed: torch.Tensor | None = None  # (B, 1) m/s
 
     def detach(self) -> "LatentState":
-        return LatentState(self.history.detach(), self.state.detach(), self.action.detach())
+        speed = None if self.speed is None else self.speed.detach()
+        return LatentState(self.history.detach(), self.state.detach(), self.action.detach(), speed)
 
     def index(self, i) -> "LatentState":
-        return LatentState(self.history[i], self.state[i], self.action[i])
+        speed = None if self.speed is None else self.speed[i]
+        return LatentState(self.history[i], self.state[i], self.action[i], speed)
 
 
 @dataclass
@@ -302,6 +335,7 @@ class Rollout:
     final: LatentState
     # p(s_t | sg(H_t-1), applied a_t-1), only when training with loss.kl_applied > 0
     prior_applied: Gaussian | None = None
+    speeds: torch.Tensor | None = None  # v_t (B, T, 1), grid layout: observed, or integrated in imagination
 
     @property
     def latents(self) -> torch.Tensor:
@@ -316,6 +350,13 @@ def _scale_grad(x: torch.Tensor, k: float) -> torch.Tensor:
     return x.detach() if k == 0.0 else x.detach() + k * (x - x.detach())
 
 
+def _need_speed(speed: torch.Tensor | None) -> torch.Tensor:
+    if speed is None:
+        raise ValueError("the grid layout moves the state by the ego's speed: give the LatentState its speed "
+                         "(B, 1) m/s (observe's final state and imagine's carry it)")
+    return speed
+
+
 def _stack(gs: list[Gaussian]) -> Gaussian:
     return Gaussian(torch.stack([g.mean for g in gs], 1), torch.stack([g.std for g in gs], 1))
 
@@ -325,21 +366,51 @@ class WorldModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = PerceptionEncoder(cfg.encoder, route_size=cfg.bev_size)
-        self.rssm = RSSM(cfg.rssm, obs_dim=cfg.encoder.obs_dim)
-        self.policy = DrivingPolicy(cfg.policy, cfg.rssm.state_dim, cfg.rssm.history_dim)
-        spec = DecoderSpec(
-            latent_dim=cfg.latent_dim, num_cameras=cfg.num_cameras, image_height=cfg.image_size,
-            image_width=cfg.image_size, bev_size=cfg.bev_size, bev_classes=cfg.bev_classes,
+        if cfg.latent == "bev" and len(cfg.cameras) != cfg.num_cameras:
+            raise ValueError(
+                f"model.cameras has {len(cfg.cameras)} entries for {cfg.num_cameras} cameras: the grid layout "
+                "needs each camera's intrinsics and extrinsics (build the config with model_preset(name, sensors))"
+            )
+        if cfg.latent == "bev":
+            from wmgen.model.grid_rssm import GridEncoder, GridPolicy, GridRSSM
+
+            self.grid_encoder = GridEncoder(
+                cfg.encoder, cfg.grid, cfg.image_size, cfg.bev_size, cfg.bev_resolution, cfg.bev_ego_row,
+                cfg.range_beams, cfg.range_max_m,
+            )
+            self.rssm = GridRSSM(cfg.grid, self.grid_encoder.out_channels, cfg.encoder.obs_dim,
+                                 cfg.rssm.min_std, cfg.rssm.init_std)
+            self.policy = GridPolicy(cfg.grid, cfg.policy.hidden_dim, cfg.policy.layers)
+        else:
+            self.rssm = RSSM(cfg.rssm, obs_dim=cfg.encoder.obs_dim)
+            self.policy = DrivingPolicy(cfg.policy, cfg.rssm.state_dim, cfg.rssm.history_dim)
+        self.decoder = build_decoder(cfg.decoder, self.decoder_spec(), cfg.decoder_config)
+
+    @property
+    def grid(self) -> bool:
+        return self.cfg.latent == "bev"
+
+    def decoder_spec(self) -> DecoderSpec:
+        """What a decoder of this model's latents must take and produce."""
+        c = self.cfg
+        layout = None
+        if self.grid:
+            from wmgen.model.grid_rssm import grid_layout
+
+            layout = grid_layout(c.grid, c.bev_size, c.bev_resolution, c.bev_ego_row, c.cameras)
+        return DecoderSpec(
+            latent_dim=c.latent_dim, num_cameras=c.num_cameras, image_height=c.image_size,
+            image_width=c.image_size, bev_size=c.bev_size, bev_classes=c.bev_classes,
+            layout=c.latent, grid=layout,
         )
-        self.decoder = build_decoder(cfg.decoder, spec, cfg.decoder_config)
 
     # ------------------------------------------------------------------ state
 
     def initial(self, batch_size: int, device: torch.device | str = "cpu") -> LatentState:
-        r = self.cfg.rssm
+        c = self.cfg
         return LatentState(
-            history=torch.zeros(batch_size, r.history_dim, device=device),
-            state=torch.zeros(batch_size, r.state_dim, device=device),
+            history=torch.zeros(batch_size, c.history_dim, device=device),
+            state=torch.zeros(batch_size, c.state_dim, device=device),
             action=torch.zeros(batch_size, 2, device=device),
         )
 
@@ -351,10 +422,44 @@ class WorldModel(nn.Module):
         ``loss.policy_kl_grad`` (the value is unchanged)."""
         return _scale_grad(a, self.cfg.loss.policy_kl_grad)
 
+    # ------------------------------------------------------------------ one step, both layouts
+    # The viewer and the fidelity forks step the model by hand; these name the step in either
+    # layout. ``h_cond`` is the history a step is conditioned on (``Rollout.histories``): for the
+    # grid, H_{t-1} already moved into frame t.
+
+    def policy_action(self, s: torch.Tensor, h_cond: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
+        """a_t = π(s_t, H_{t-1}) (the grid's policy also reads the speed (B, 1))."""
+        if self.grid:
+            return self.policy(s, h_cond, _need_speed(speed))
+        return self.policy(s, h_cond)
+
+    def history_step(self, h_cond: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """H_t from the history step t was conditioned on, s_t and a_t."""
+        if self.grid:
+            return self.rssm.history(h_cond, s)
+        return self.rssm.history(h_cond, s, action)
+
+    def prior_step(self, h: torch.Tensor, action: torch.Tensor, speed: torch.Tensor | None = None
+                   ) -> tuple[Gaussian, torch.Tensor, torch.Tensor | None]:
+        """p(s_{t+1} | H_t, a_t) and the history and speed step t+1 is conditioned on (the grid:
+        H_t moved by the kinematic bicycle of a_t at speed v_t (B, 1))."""
+        if self.grid:
+            motion, v = bicycle(action, _need_speed(speed))
+            h_cond = self.rssm.warp(h, motion)
+            return self.rssm.prior(h_cond, action, v), h_cond, v
+        return self.rssm.prior(h, action), h, speed
+
+    def posterior_step(self, obs, h_cond: torch.Tensor, action: torch.Tensor) -> Gaussian:
+        """q(s_t | o_t, H_{t-1}, a_{t-1}) for one step of ``encode``'s output (``obs[:, t]``)."""
+        return self.rssm.posterior(obs, h_cond, action)
+
     # ------------------------------------------------------------------ training-time filtering
 
-    def encode(self, batch: dict) -> torch.Tensor:
-        """o (B, T, obs_dim) from a batch of the episode dataset."""
+    def encode(self, batch: dict):
+        """o (B, T, obs_dim) from a batch of the episode dataset; the grid layout: a
+        ``GridObservation`` (lifted inputs, scene vector, ego-motion, speed; indexable like o)."""
+        if self.grid:
+            return self.grid_encoder(batch, self.encoder)
         return self.encoder(
             batch["rgb"], batch["route"], batch["speed"], batch["ego_motion"],
             batch["intrinsics"], batch["extrinsics"], extra=batch.get("extra"),
@@ -371,6 +476,8 @@ class WorldModel(nn.Module):
         ``sample=False`` follows the posterior means without switching (deterministic:
         inspection, decoding, reports).
         """
+        if self.grid:
+            return self._observe_grid(obs, actions, state, generator, switch_prob, sample)
         b, t_len = obs.shape[:2]
         bc = self.cfg.mode == "bc"
         p_switch = (self.cfg.switch_prob if switch_prob is None else switch_prob) if sample else 0.0
@@ -407,6 +514,53 @@ class WorldModel(nn.Module):
             prior_applied=_stack(priors_applied) if priors_applied else None,
         )
 
+    def _observe_grid(self, obs, actions, state, generator, switch_prob, sample) -> Rollout:
+        """``observe`` for the grid: the posterior's history moves by the recorded ego-motion, the
+        prior's by the kinematic bicycle of the policy's previous action, so the dynamics KL
+        reaches the policy through the warp."""
+        b, t_len = obs.shape[:2]
+        bc = self.cfg.mode == "bc"
+        p_switch = (self.cfg.switch_prob if switch_prob is None else switch_prob) if sample else 0.0
+        applied_kl = not bc and self.cfg.loss.kl_applied > 0
+        state = state or self.initial(b, obs.scene.device)
+        h, a_policy = state.history, state.action
+        a_applied = state.action
+        v_prev = obs.speed[:, 0] if state.speed is None else state.speed
+        rssm = self.rssm
+        steps = obs.unbind_time()  # one unbind: its backward is one stack, not a full-size zero per step
+        states, hists, acts, priors, posts, priors_applied = [], [], [], [], [], []
+        for t in range(t_len):
+            o = steps[t]
+            h_obs = rssm.warp(h, planar_motion(o.ego_motion))
+            post = rssm.posterior(o, h_obs, a_applied)
+            if bc:
+                s = post.mean
+            else:
+                motion, v_hat = bicycle(a_policy, v_prev)
+                h_pol = rssm.warp(_scale_grad(h, self.cfg.loss.history_kl_grad), motion)
+                prior = rssm.prior(h_pol, a_policy, v_hat, frozen=applied_kl)
+                priors.append(prior)
+                if applied_kl:
+                    m_app, v_app = bicycle(a_applied, v_prev)
+                    priors_applied.append(rssm.prior(rssm.warp(h.detach(), m_app), a_applied, v_app))
+                s = post.rsample(generator) if sample else post.mean
+                if p_switch > 0 and t > 0:
+                    use_prior = torch.rand(b, 1, generator=generator, device=s.device) < p_switch
+                    s = torch.where(use_prior, prior.rsample(generator), s)
+            a = self.policy(s, h_obs, o.speed)
+            states.append(s)
+            hists.append(h_obs)
+            acts.append(a)
+            posts.append(post)
+            h = rssm.history(h_obs, s)
+            a_policy, a_applied, v_prev = self._to_prior(a), actions[:, t], o.speed
+        return Rollout(
+            states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
+            prior=_stack(priors) if priors else None, posterior=_stack(posts),
+            final=LatentState(h, states[-1], a_policy, v_prev),
+            prior_applied=_stack(priors_applied) if priors_applied else None, speeds=obs.speed,
+        )
+
     def forward(self, batch: dict, generator: torch.Generator | None = None):
         """Training forward = the loss (so DistributedDataParallel can wrap the model)."""
         return self.loss(batch, generator)
@@ -435,11 +589,14 @@ class WorldModel(nn.Module):
         total = total + terms["action"]
         if rollout.prior is not None:
             q, p = rollout.posterior, rollout.prior
-            kl_dyn = gaussian_kl(q.detach(), p)  # (B, T)
-            kl_rep = gaussian_kl(q, p.detach())  # (B, T)
+            # the grid's KL is summed over each cell's channels and averaged over the cells, as the
+            # reconstruction terms are averaged over pixels; free nats are then per cell
+            per = 1.0 / self.cfg.grid.cells if self.grid else 1.0
+            kl_dyn = per * gaussian_kl(q.detach(), p)  # (B, T)
+            kl_rep = per * gaussian_kl(q, p.detach())  # (B, T)
             kl = lc.kl_dyn * kl_dyn.clamp(min=lc.free_nats_dyn).mean() + lc.kl_rep * kl_rep.clamp(min=lc.free_nats).mean()
             if rollout.prior_applied is not None:
-                kl = kl + lc.kl_applied * gaussian_kl(q.detach(), rollout.prior_applied).mean()
+                kl = kl + lc.kl_applied * per * gaussian_kl(q.detach(), rollout.prior_applied).mean()
             terms["kl"] = lc.kl_weight * kl
             terms["kl_raw"] = kl_dyn.mean().detach()  # the unclipped KL, for logging
             total = total + terms["kl"]
@@ -486,12 +643,25 @@ class WorldModel(nn.Module):
     def act(
         self, state: LatentState, rgb: torch.Tensor, prev_rgb: torch.Tensor, route: torch.Tensor,
         speed: torch.Tensor, ego_motion: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
+        range_scan: torch.Tensor | None = None, range_rate: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, LatentState]:
         """One deployment step (batch-first, no time axis): returns a_t (B, 2) and the new state.
 
         ``state.action`` must hold the action actually applied at t−1 (it stands in for
-        the expert's in the posterior).
+        the expert's in the posterior). ``range_scan``/``range_rate`` (B, R): the range sensor,
+        read by a grid model built with ``range_beams``.
         """
+        if self.grid:
+            batch = {"rgb": rgb[:, None], "route": route[:, None], "speed": speed[:, None],
+                     "ego_motion": ego_motion[:, None], "intrinsics": intrinsics, "extrinsics": extrinsics,
+                     "prev_rgb": prev_rgb}
+            if range_scan is not None:
+                batch["range"], batch["range_rate"] = range_scan[:, None], range_rate[:, None]
+            o = self.encode(batch)[:, 0]
+            h_obs = self.rssm.warp(state.history, planar_motion(ego_motion))
+            s = self.rssm.posterior(o, h_obs, state.action).mean
+            a = self.policy(s, h_obs, speed)
+            return a, LatentState(self.rssm.history(h_obs, s), s, a, speed)
         obs = self.encoder(
             rgb[:, None], route[:, None], speed[:, None], ego_motion[:, None], intrinsics, extrinsics,
             prev_rgb=prev_rgb,
@@ -511,14 +681,18 @@ class WorldModel(nn.Module):
 
         actions: None = follow the policy; a tensor (B, horizon, 2) = commanded actions;
         a callable (k, policy_action) → action = e.g. the policy with a push at some steps.
-        ``sample`` draws from the prior instead of taking its mean.
+        ``sample`` draws from the prior instead of taking its mean. The grid layout needs
+        ``state.speed``: the bicycle model moves the grid by the action at that speed.
         """
-        h, a_prev = state.history, state.action
+        h, a_prev, v = state.history, state.action, state.speed
+        if self.grid:
+            _need_speed(v)
         states, hists, acts, priors = [], [], [], []
+        speeds = []
         for k in range(horizon):
-            prior = self.rssm.prior(h, a_prev)
+            prior, h, v = self.prior_step(h, a_prev, v)
             s = prior.rsample(generator) if sample else prior.mean
-            a = self._act(s, h)
+            a = self.policy_action(s, h, v)
             if isinstance(actions, torch.Tensor):
                 a = actions[:, k]
             elif actions is not None:
@@ -527,11 +701,13 @@ class WorldModel(nn.Module):
             hists.append(h)
             acts.append(a)
             priors.append(prior)
-            h = self.rssm.history(h, s, a)
+            speeds.append(v)
+            h = self.history_step(h, s, a)
             a_prev = a
         return Rollout(
             states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
-            prior=_stack(priors), posterior=None, final=LatentState(h, states[-1], a_prev),
+            prior=_stack(priors), posterior=None, final=LatentState(h, states[-1], a_prev, v),
+            speeds=torch.stack(speeds, 1) if self.grid else None,
         )
 
     @torch.no_grad()

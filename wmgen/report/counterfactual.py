@@ -59,14 +59,16 @@ class _BrakingAgent:
         self.inner.applied(action)
 
 
-def _state_after(view, t: int):
+def _state_after(view, t: int, model):
     """The latent state after real frame t of a filtered drive (what imagination starts from)."""
     from wmgen.model.world_model import LatentState
 
     r = view.rollout
     if t + 1 >= r.states.shape[1]:
         return r.final
-    return LatentState(history=r.histories[:, t + 1], state=r.states[:, t], action=r.actions[:, t])
+    speed = None if r.speeds is None else r.speeds[:, t]
+    return LatentState(model.history_step(r.histories[:, t], r.states[:, t], r.actions[:, t]), r.states[:, t],
+                       r.actions[:, t], speed)
 
 
 def _imagine(ctx, view, t: int, push: str) -> dict:
@@ -74,7 +76,7 @@ def _imagine(ctx, view, t: int, push: str) -> dict:
     from wmgen.report import core
     from wmgen.report.media import to_uint8_images
 
-    rollout = core.imagine(ctx.model, _state_after(view, t), ctx.cfg.horizon, core.PUSH_SCRIPTS[push])
+    rollout = core.imagine(ctx.model, _state_after(view, t, ctx.model), ctx.cfg.horizon, core.PUSH_SCRIPTS[push])
     dec = core.decode_latents(ctx.decoder, rollout.latents, reference=core.reference_frame(view.ep.rgb[0]))
     bev = dec.bev[0].numpy()  # (H, Hb, Wb)
     res, ego_row = ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row

@@ -10,6 +10,8 @@ Frames (stated once, used everywhere in wmgen):
   z up (ISO 8855 / ROS REP-103).
 * **Camera frame C** — OpenCV: x right, y down, z along the optical axis.
   ``CameraConfig.extrinsics()`` is the 4×4 camera-to-ego transform ``T_E_C``.
+* **Range scan** — planar, in the ego frame's ground plane; beam i points at the bearing
+  ``2π·i / beams``, counter-clockwise from ego-forward (beam 0 ahead, beam beams/4 left).
 
 Units: metres, radians inside the code, degrees only in config fields whose
 name ends in ``_deg``.
@@ -18,6 +20,8 @@ name ends in ``_deg``.
 from __future__ import annotations
 
 import math
+import numbers
+import operator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,11 +112,55 @@ class BEVConfig:
 
 
 @dataclass(frozen=True)
+class RangeSensorConfig:
+    """A 360° lidar-like range scan with radar-like range rate, from the vehicles' boxes.
+
+    The scan is planar: rays start at the ego's centre and run in the ground plane, so
+    ``height_m`` only documents where such a sensor would sit. Noise model: every return's
+    range gains N(0, ``range_noise_m``²), clipped to [0, max_range_m]; each beam independently
+    returns nothing with probability ``dropout``. See ``wmgen.sim.range_sensor``.
+    """
+
+    beams: int = 360  # evenly spaced over 360°
+    # no return reads this [m]; 125 m returns the leader on 97 % of the highway expert's braking
+    # frames, 100 m on 78 % (its rear bumper is beyond 100 m on the rest; benchmarks/expert_lookahead.py)
+    max_range_m: float = 125.0
+    range_noise_m: float = 0.1  # Gaussian σ of each return's range [m]
+    dropout: float = 0.02  # probability that a beam returns nothing
+    height_m: float = 0.8  # mount height above the ground [m]; documented only
+
+    def __post_init__(self) -> None:
+        try:  # canonical types, so that to_dict() of equal configs is equal JSON
+            object.__setattr__(self, "beams", operator.index(self.beams))
+        except TypeError:
+            raise ValueError(f"range.beams must be an integer number of beams (e.g. 360), got {self.beams!r}") from None
+        for name in ("max_range_m", "range_noise_m", "dropout", "height_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"range.{name} must be a number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if not 4 <= self.beams <= 4096:
+            raise ValueError(f"range.beams must be in [4, 4096] (e.g. 360 for 1° steps), got {self.beams}")
+        if not 0.0 < self.max_range_m <= 1000.0:
+            raise ValueError(f"range.max_range_m must be in (0, 1000] m (e.g. 100), got {self.max_range_m}")
+        if not 0.0 <= self.range_noise_m < self.max_range_m:
+            raise ValueError(
+                f"range.range_noise_m must be >= 0 m and below max_range_m (e.g. 0.1), got {self.range_noise_m}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"range.dropout must be a probability in [0, 1) (e.g. 0.02), got {self.dropout}")
+        if not 0.0 <= self.height_m <= 10.0:
+            raise ValueError(f"range.height_m must be in [0, 10] m (e.g. 0.8), got {self.height_m}")
+
+
+@dataclass(frozen=True)
 class SensorConfig:
-    """Every sensor of a drive. The route raster shares the BEV's geometry."""
+    """Every sensor of a drive. The route raster shares the BEV's geometry; ``range`` is the
+    optional range scan (None: none recorded)."""
 
     cameras: tuple[CameraConfig, ...] = field(default_factory=lambda: (CameraConfig(),))
     bev: BEVConfig = field(default_factory=BEVConfig)
+    range: RangeSensorConfig | None = None
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -123,27 +171,42 @@ class SensorConfig:
         sizes = {(c.width, c.height) for c in self.cameras}
         if len(sizes) != 1:
             raise ValueError(f"sensors.cameras: all cameras must share one resolution, got {sorted(sizes)}")
+        if self.range is not None and not isinstance(self.range, RangeSensorConfig):
+            raise ValueError(
+                f"sensors.range must be a RangeSensorConfig or None, got {type(self.range).__name__}; "
+                "build it with RangeSensorConfig(**fields)"
+            )
 
     def to_dict(self) -> dict:
         return {
             "cameras": [c.__dict__.copy() for c in self.cameras],
             "bev": self.bev.__dict__.copy(),
+            "range": None if self.range is None else self.range.__dict__.copy(),
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> "SensorConfig":
+        """Inverse of ``to_dict``; a dict without ``"range"`` (written before the scan existed) has none."""
         cams = tuple(
             CameraConfig(**{**c, "position": tuple(c["position"]), "rotation_deg": tuple(c["rotation_deg"])})
             for c in d["cameras"]
         )
-        return cls(cameras=cams, bev=BEVConfig(**d["bev"]))
+        scan = d.get("range")
+        return cls(cameras=cams, bev=BEVConfig(**d["bev"]), range=None if scan is None else RangeSensorConfig(**scan))
 
 
 SENSOR_PRESETS: dict[str, SensorConfig] = {
     # tests: seconds on a CPU
-    "tiny": SensorConfig(cameras=(CameraConfig(width=32, height=32),), bev=BEVConfig(size=32, resolution=1.0)),
-    # CPU training in under an hour
-    "small": SensorConfig(cameras=(CameraConfig(width=64, height=64),), bev=BEVConfig(size=64, resolution=0.5)),
+    "tiny": SensorConfig(
+        cameras=(CameraConfig(width=32, height=32),), bev=BEVConfig(size=32, resolution=1.0),
+        range=RangeSensorConfig(beams=64, max_range_m=48.0),
+    ),
+    # CPU training in under an hour. The expert's highway leader is beyond the 24 m BEV on every
+    # braking frame; the 100 m scan returns it on 78 % of them (the rest: beyond 100 m; docs/sensors.md)
+    "small": SensorConfig(
+        cameras=(CameraConfig(width=64, height=64),), bev=BEVConfig(size=64, resolution=0.5),
+        range=RangeSensorConfig(),
+    ),
     # ``small`` that sees the car the expert brakes for (docs/results.md, "Why"). On the
     # highway that car is a median 57 m ahead (quartiles 53-67 m; benchmarks/expert_lookahead.py):
     # 1 px wide in the 90° camera and beyond the small BEV's 24 m. A second, 30° camera pitched
@@ -155,9 +218,11 @@ SENSOR_PRESETS: dict[str, SensorConfig] = {
             CameraConfig(name="tele", width=64, height=64, fov_deg=30.0, rotation_deg=(0.0, 3.0, 0.0)),
         ),
         bev=BEVConfig(size=64, resolution=1.25, ego_row=0.875),
+        range=RangeSensorConfig(),
     ),
     # the paper's scale: 192×192 BEV at 0.2 m/px; 224×224 camera for a patch-14 DINOv2
     "paper": SensorConfig(
-        cameras=(CameraConfig(width=224, height=224),), bev=BEVConfig(size=192, resolution=0.2)
+        cameras=(CameraConfig(width=224, height=224),), bev=BEVConfig(size=192, resolution=0.2),
+        range=RangeSensorConfig(),
     ),
 }

@@ -38,6 +38,18 @@ ARRAY_FIELDS: dict[str, tuple[str, int | None]] = {
 }
 """Per-frame arrays of a drive, leading dimension T (frames)."""
 
+OPTIONAL_FIELDS: dict[str, tuple[str, int | None]] = {
+    "range": ("float32", 1),  # (T, beams) [m], when SensorConfig.range is set
+    "range_rate": ("float32", 1),  # (T, beams) [m/s]
+}
+"""Per-frame arrays a drive holds only when its sensor config has the sensor; a drive has all of
+them or none (``optional_fields``)."""
+
+
+def optional_fields(sensors: SensorConfig) -> tuple[str, ...]:
+    """The ``OPTIONAL_FIELDS`` a drive recorded with ``sensors`` holds."""
+    return tuple(OPTIONAL_FIELDS) if sensors.range is not None else ()
+
 
 def check_action_noise(value) -> tuple[float, float]:
     """``(σ steering, σ acceleration)``, both in [0, 1] action units, as floats; ValueError otherwise."""
@@ -75,7 +87,8 @@ class DriveSpec:
 
 @dataclass
 class DriveRecord:
-    """A recorded drive. ``arrays`` follow ``ARRAY_FIELDS``; ``constants`` are per drive."""
+    """A recorded drive. ``arrays`` follow ``ARRAY_FIELDS`` (plus ``OPTIONAL_FIELDS`` its sensors
+    record); ``constants`` are per drive."""
 
     attrs: dict
     arrays: dict[str, np.ndarray]
@@ -122,7 +135,9 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig, on_frame=None) -> Drive
     action_rng = np.random.default_rng([spec.seed, 0xDA27])
     action_std = np.asarray(spec.action_noise, dtype=np.float32)
 
-    frames: dict[str, list] = {name: [] for name in ARRAY_FIELDS}
+    extra = optional_fields(sensors)
+    fields = {**ARRAY_FIELDS, **{name: OPTIONAL_FIELDS[name] for name in extra}}
+    frames: dict[str, list] = {name: [] for name in fields}
     prev_pose = None
     crashed = off_road = False
     for t in range(spec.steps):
@@ -140,6 +155,8 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig, on_frame=None) -> Drive
         frames["rgb"].append(obs["rgb"])
         frames["bev"].append(obs["bev"])
         frames["route"].append(obs["route"])
+        for name in extra:
+            frames[name].append(obs[name])
         frames["speed"].append(scene.speed)
         frames["action"].append(label)
         frames["applied_action"].append(np.asarray(applied, dtype=np.float32))
@@ -158,7 +175,7 @@ def record_drive(spec: DriveSpec, sensors: SensorConfig, on_frame=None) -> Drive
             break
 
     arrays = {
-        name: np.asarray(values, dtype=ARRAY_FIELDS[name][0]) for name, values in frames.items()
+        name: np.asarray(values, dtype=fields[name][0]) for name, values in frames.items()
     }
     attrs = {
         "scenario": spec.scenario,

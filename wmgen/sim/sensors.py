@@ -1,4 +1,5 @@
-"""The sensor suite of a drive: every camera, the semantic BEV and the route raster.
+"""The sensor suite of a drive: every camera, the semantic BEV, the route raster and the
+optional range scan.
 
 ``SensorSuite.render`` is the only entry point the drive recorder needs. All
 per-camera work that does not change per frame (pixel rays, ground points,
@@ -15,6 +16,7 @@ from wmgen.sim.bev import render_bev, render_route
 from wmgen.sim.camera import CameraRenderer
 from wmgen.sim.config import SensorConfig
 from wmgen.sim.geometry import ground_raster
+from wmgen.sim.range_sensor import render_range
 from wmgen.sim.state import SceneState
 
 
@@ -25,7 +27,8 @@ def raster_cell_for(config: SensorConfig) -> float:
 
 
 class SensorSuite:
-    """Renders ``{"rgb", "bev", "route"}`` for one SensorConfig."""
+    """Renders ``{"rgb", "bev", "route"}``, plus ``{"range", "range_rate"}`` when the config has a
+    range sensor, for one SensorConfig."""
 
     def __init__(self, config: SensorConfig) -> None:
         self.config = config
@@ -35,14 +38,18 @@ class SensorSuite:
         self.extrinsics = np.stack([c.extrinsics() for c in config.cameras]).astype(np.float32)  # (NCAM, 4, 4)
 
     def render(self, scene: SceneState, appearance: Appearance | str, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """One frame: rgb (NCAM, H, W, 3) uint8, bev (Hb, Wb) uint8 classes, route (Hb, Wb) uint8 {0, 1}."""
+        """One frame: rgb (NCAM, H, W, 3) uint8, bev (Hb, Wb) uint8 classes, route (Hb, Wb) uint8 {0, 1};
+        with a range sensor also range (beams,) float32 [m] and range_rate (beams,) float32 [m/s]."""
         app = get_appearance(appearance) if isinstance(appearance, str) else appearance
         if not isinstance(app, Appearance):
             raise ValueError(f"render: appearance must be an Appearance or a name, got {type(appearance).__name__}")
         raster = ground_raster(scene.road, self.raster_cell)
         rgb = np.stack([cam.render(scene, raster, app, rng) for cam in self.cameras])  # (NCAM, H, W, 3)
-        return {
+        out = {
             "rgb": rgb,
             "bev": render_bev(self.config.bev, scene),
             "route": render_route(self.config.bev, scene),
         }
+        if self.config.range is not None:  # its noise is drawn after the cameras': their noise stays the same
+            out.update(render_range(self.config.range, scene, rng))
+        return out

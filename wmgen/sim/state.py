@@ -38,6 +38,8 @@ class SceneState:
     route:     (M, 2) polyline of the path the ego should follow, from near the ego onwards.
     road:      the drive's static road geometry.
     speed:     ego speed [m/s].
+    vehicle_velocities: (N, 2) other vehicles' velocities [m/s], or None (range rate reads 0).
+    ego_velocity: (2,) the ego's velocity [m/s], or None (taken as zero).
     """
 
     ego_pose: np.ndarray
@@ -47,6 +49,8 @@ class SceneState:
     route: np.ndarray
     road: RoadGeometry
     speed: float = 0.0
+    vehicle_velocities: np.ndarray | None = None
+    ego_velocity: np.ndarray | None = None
 
     def world_to_ego(self, xy: np.ndarray) -> np.ndarray:
         """World-frame points (..., 2) to the ego frame (x forward, y left)."""

@@ -207,10 +207,11 @@ class DrivingWorld:
         ego = self.ego
         others = [v for v in self.road.vehicles if v is not ego]
         others += [o for o in self.road.objects if getattr(o, "solid", False)]
-        rows, ids = [], []
+        rows, ids, vel = [], [], []
         for v in others:
             rows.append([v.position[0], -v.position[1], _wrap(-v.heading), v.LENGTH, v.WIDTH])
             ids.append(self._vehicle_id(v))
+            vel.append([v.velocity[0], -v.velocity[1]])  # highway-env -> W
         return SceneState(
             ego_pose=self.ego_pose,
             ego_size=np.array([ego.LENGTH, ego.WIDTH], dtype=np.float64),
@@ -219,6 +220,8 @@ class DrivingWorld:
             route=self.route_polyline(),
             road=self.road_geometry(),
             speed=float(ego.speed),
+            vehicle_velocities=np.asarray(vel, dtype=np.float64).reshape(-1, 2),
+            ego_velocity=np.array([ego.velocity[0], -ego.velocity[1]], dtype=np.float64),
         )
 
     def road_geometry(self) -> RoadGeometry:

@@ -87,7 +87,7 @@ def check_decoder_fits(decoder: Decoder, model, where: str = "the decoder") -> N
     if spec.latent_dim != cfg.latent_dim:
         raise WmgenError(
             f"{where}: decoder latent_dim {spec.latent_dim} does not match the world model's "
-            f"{cfg.latent_dim} (state {cfg.rssm.state_dim} + history {cfg.rssm.history_dim}); "
+            f"{cfg.latent_dim} (state {cfg.state_dim} + history {cfg.history_dim}); "
             "it was trained on another checkpoint: retrain it with `wmgen train-decoder` on this "
             "one"
         )

@@ -60,6 +60,8 @@ class RealEpisode:
     seed: int | None = None
     sensors: dict | None = None  # SensorConfig.to_dict() (JSON form) the drive was rendered with
     disturbed: np.ndarray | None = None  # (T,) bool: a disturbance overrode the steering
+    range_scan: np.ndarray | None = None  # (T, R) float32 m: the range sensor, where the drive has one
+    range_rate: np.ndarray | None = None  # (T, R) float32 m/s
     attrs: dict = field(default_factory=dict)  # the drive's remaining attributes
 
     @property
@@ -96,6 +98,8 @@ def _from_record(record, source: str, sensors: dict | None) -> RealEpisode:
         seed=int(attrs["seed"]) if "seed" in attrs else None,
         sensors=_json_form(sensors),
         disturbed=np.asarray(a["disturbed"], bool) if "disturbed" in a else None,
+        range_scan=np.asarray(a["range"], np.float32) if "range" in a else None,
+        range_rate=np.asarray(a["range_rate"], np.float32) if "range_rate" in a else None,
         attrs=attrs,
     )
 
@@ -263,7 +267,7 @@ def model_batch(
     def t(x: np.ndarray, dtype=np.float32) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(x, dtype=dtype))[None]
 
-    return {
+    batch = {
         "rgb": torch.from_numpy(rgb)[None],
         "bev": t(ep.bev[s], np.int64),  # (1, T, Hb, Wb)
         "route": t(ep.route[s][:, None]),  # (1, T, 1, Hb, Wb)
@@ -274,3 +278,6 @@ def model_batch(
         "intrinsics": t(ep.intrinsics),  # (1, NCAM, 3, 3)
         "extrinsics": t(ep.extrinsics),  # (1, NCAM, 4, 4)
     }
+    if ep.range_scan is not None:  # (1, T, R) each: the range sensor
+        batch["range"], batch["range_rate"] = t(ep.range_scan[s]), t(ep.range_rate[s])
+    return batch

@@ -1,0 +1,269 @@
+"""The scene-grid state: its geometry (warp, bicycle, lift, ground lookup, range raster) against
+hand-made cases, the grid world model's shapes, the KL's gradient reaching the policy through the
+warp, and save → load."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from wmgen.model.grid import GridConfig, GridGeometry, bev_points, bicycle
+from wmgen.model.presets import model_preset
+from wmgen.model.world_model import WorldModel, WorldModelConfig
+from wmgen.sim.config import SENSOR_PRESETS, BEVConfig, CameraConfig
+
+CFG = GridConfig(cell_m=1.0, ahead_m=20.0, behind_m=20.0, side_m=20.0, state_channels=2, history_channels=3)
+
+
+def _cell(geo: GridGeometry, x: float, y: float) -> tuple[int, int]:
+    c = geo.cfg
+    return int((c.ahead_m - x) // c.cell_m), int((c.side_m - y) // c.cell_m)
+
+
+def test_warp_turns_a_straight_line_by_ninety_degrees():
+    geo = GridGeometry(CFG)
+    grid = torch.zeros(1, 1, CFG.rows, CFG.cols)
+    for x in range(3, 15):  # a line straight ahead of the old ego, x = 3..14 m, y = 0
+        r, c = _cell(geo, x + 0.5, 0.5)
+        grid[0, 0, r, c] = 1.0
+    # the ego turns 90° left on the spot: what was ahead is now on its right (−y)
+    out = geo.warp(grid, torch.tensor([[0.0, 0.0, math.pi / 2]]))[0, 0]
+    for x in range(4, 14):
+        r, c = _cell(geo, 0.5, -(x + 0.5))  # old (x, 0.5) → new (0.5, −x)
+        assert out[r, c] > 0.99, (x, out[r, c])
+    assert out.sum() == pytest.approx(grid.sum(), abs=1.5)
+    ahead = out[: CFG.rows // 2 - 1].sum()
+    assert ahead < 1e-4  # nothing is left ahead of the new ego
+
+
+def test_warp_moves_the_world_back_as_the_ego_drives_forward():
+    geo = GridGeometry(CFG)
+    grid = torch.zeros(1, 1, CFG.rows, CFG.cols)
+    r, c = _cell(geo, 10.5, 4.5)
+    grid[0, 0, r, c] = 1.0
+    out = geo.warp(grid, torch.tensor([[3.0, 1.0, 0.0]]))[0, 0]  # 3 m forward, 1 m left
+    r2, c2 = _cell(geo, 7.5, 3.5)
+    assert out[r2, c2] == pytest.approx(1.0)
+    # differentiable in the motion
+    motion = torch.tensor([[2.7, 1.0, 0.0]], requires_grad=True)
+    geo.warp(grid, motion)[0, 0, r2, c2].backward()
+    assert motion.grad.abs().sum() > 0
+
+
+def test_bicycle_matches_the_viewer_and_is_differentiable():
+    from wmgen.viewer.frames import bicycle_step
+
+    for steer, accel, v in ((0.0, 0.0, 20.0), (0.3, -0.5, 15.0), (-0.7, 1.0, 30.0)):
+        pose, speed = bicycle_step(np.zeros(3), v, np.array([steer, accel]))
+        motion, nxt = bicycle(torch.tensor([[steer, accel]], dtype=torch.float64), torch.tensor([[v]], dtype=torch.float64))
+        assert motion[0].numpy() == pytest.approx(pose, abs=1e-9)
+        assert float(nxt) == pytest.approx(speed)
+    a = torch.tensor([[0.2, 0.0]], requires_grad=True)
+    bicycle(a, torch.tensor([[20.0]]))[0][0, 2].backward()
+    assert a.grad[0, 0] > 0  # steering left turns the ego left
+
+
+def test_lift_and_ground_lookup_agree_with_the_pinhole_camera():
+    cam = CameraConfig(width=64, height=64)
+    k = torch.tensor(cam.intrinsics(), dtype=torch.float32)
+    t = torch.tensor(cam.extrinsics(), dtype=torch.float32)
+    geo = GridGeometry(GridConfig(cell_m=2.0, ahead_m=40.0, behind_m=8.0, side_m=16.0, heights=(0.0,)))
+    # every ground pixel's point, projected back into the camera, lands on that pixel
+    xy, ground = geo.ground_points(k[None], t[None], 64, 64)
+    assert not ground[0, :20].any()  # the top rows see the sky or beyond the grid
+    assert ground[0, -1].all()  # the bottom row sees the road just ahead
+    v, u = 60, 40
+    p = torch.tensor([*xy[0, v, u].tolist(), 0.0, 1.0])
+    pc = torch.linalg.inv(t) @ p
+    pix = k @ pc[:3]
+    assert (pix[:2] / pix[2]).tolist() == pytest.approx([u + 0.5, v + 0.5], abs=1e-3)
+    # lift: cells straight ahead on the ground project onto the image's central column
+    uv, valid = geo.lift_points(k[None, None], t[None, None], 64, 64)
+    r, c = 5, 7  # x = 29 m, y = 1 m
+    assert valid[0, 0, r, c]
+    assert uv[0, 0, r, c, 0].item() == pytest.approx(2 * (32 - 32 / 29 * 0.5) / 64 - 1, abs=0.02)
+    assert not valid[0, 0, -1].any()  # the row behind the ego is outside the view
+
+
+def test_range_raster_marks_the_hit_and_the_free_space_before_it():
+    geo = GridGeometry(GridConfig(cell_m=2.0, ahead_m=60.0, behind_m=8.0, side_m=16.0))
+    beams = 360
+    ranges = torch.full((1, beams), 100.0)
+    rates = torch.zeros(1, beams)
+    ahead = [358, 359, 0, 1, 2]
+    ranges[0, ahead], rates[0, ahead] = 31.0, -5.0  # a car 31 m straight ahead, closing at 5 m/s
+    ranges[0, 80] = 9.0  # a car 9 m away, 80° to the left
+    out = geo.range_raster(ranges, rates, 100.0)[0]
+    r, c = _cell(geo, 31.0, 0.0)
+    assert out[0, r, c] == 1 and out[2, r, c] == pytest.approx(-0.5)
+    r2, c2 = _cell(geo, 9.0 * math.cos(math.radians(80)), 9.0 * math.sin(math.radians(80)))
+    assert out[0, r2, c2] == 1
+    assert out[0].sum() == 3  # the car ahead straddles two cells
+    assert out[1, _cell(geo, 15.0, 0.0)[0], _cell(geo, 15.0, 0.0)[1]] == 1  # free before the hit
+    assert out[1, _cell(geo, 41.0, 0.0)[0], _cell(geo, 41.0, 0.0)[1]] == 0  # unknown behind it
+
+
+def test_bev_points_invert_the_bev_raster():
+    bev = BEVConfig(size=16, resolution=0.5, ego_row=0.75)
+    pts = bev_points(bev.size, bev.resolution, bev.ego_row).numpy()
+    pix = bev.ego_to_pixel(pts.reshape(-1, 2)).reshape(16, 16, 2)
+    cols, rows = np.meshgrid(np.arange(16) + 0.5, np.arange(16) + 0.5)
+    assert pix[..., 0] == pytest.approx(cols) and pix[..., 1] == pytest.approx(rows)
+
+
+# ---------------------------------------------------------------------- the grid world model
+
+
+def _model(**overrides) -> WorldModel:
+    torch.manual_seed(0)
+    return WorldModel(model_preset("tiny-bev", SENSOR_PRESETS["tiny"], **overrides))
+
+
+def _batch(model: WorldModel, b: int = 2, t: int = 4) -> dict:
+    c = model.cfg
+    sens = SENSOR_PRESETS["tiny"]
+    g = torch.Generator().manual_seed(1)
+    batch = {
+        "rgb": torch.rand(b, t, 1, 3, c.image_size, c.image_size, generator=g),
+        "route": torch.zeros(b, t, 1, c.bev_size, c.bev_size),
+        "speed": torch.full((b, t, 1), 20.0),
+        "action": torch.rand(b, t, 2, generator=g) * 2 - 1,
+        "ego_motion": torch.zeros(b, t, 6),
+        "bev": torch.randint(0, 5, (b, t, c.bev_size, c.bev_size), generator=g),
+        "intrinsics": torch.tensor(sens.cameras[0].intrinsics(), dtype=torch.float32).expand(b, 1, 3, 3),
+        "extrinsics": torch.tensor(sens.cameras[0].extrinsics(), dtype=torch.float32).expand(b, 1, 4, 4),
+        "range": torch.full((b, t, c.range_beams), c.range_max_m),
+        "range_rate": torch.zeros(b, t, c.range_beams),
+    }
+    batch["applied_action"] = batch["action"]
+    batch["ego_motion"][..., 0] = 2.0
+    batch["range"][:, :, 0] = 12.0
+    return batch
+
+
+def test_grid_model_shapes_in_training_deployment_and_imagination():
+    model = _model()
+    c = model.cfg
+    assert c.latent == "bev" and c.range_beams == SENSOR_PRESETS["tiny"].range.beams
+    g = c.grid
+    batch = _batch(model)
+    total, terms = model.loss(batch)
+    assert torch.isfinite(total) and {"rgb", "bev", "action", "kl"} <= set(terms)
+    with torch.no_grad():
+        r = model.observe(model.encode(batch), batch["applied_action"], sample=False)
+        assert r.states.shape == (2, 4, g.state_channels * g.cells)
+        assert r.histories.shape == (2, 4, g.history_channels * g.cells)
+        assert r.latents.shape == (2, 4, c.latent_dim) and r.final.speed.shape == (2, 1)
+        im = model.imagine(r.final, 3)
+        assert im.states.shape == (2, 3, g.state_channels * g.cells) and im.speeds.shape == (2, 3, 1)
+        frames = model.decode(im)
+        assert frames.rgb.shape == (2, 3, 1, 3, c.image_size, c.image_size)
+        assert frames.bev_logits.shape == (2, 3, c.bev_classes, c.bev_size, c.bev_size)
+        b0 = {k: (v[:, 0] if k not in ("intrinsics", "extrinsics") else v) for k, v in batch.items()}
+        a, state = model.act(model.initial(2), b0["rgb"], b0["rgb"], b0["route"], b0["speed"], b0["ego_motion"],
+                             batch["intrinsics"], batch["extrinsics"], b0["range"], b0["range_rate"])
+        assert a.shape == (2, 2) and state.history.shape == (2, g.history_channels * g.cells)
+    with pytest.raises(ValueError, match="speed"):
+        model.imagine(model.initial(2), 2)
+
+
+def test_the_kl_reaches_the_policy_through_the_warp():
+    model = _model()
+    # cut the prior's direct view of the action (its broadcast planes): what remains is the warp
+    with torch.no_grad():
+        cs = model.cfg.grid.history_channels
+        model.rssm.prior_head.inp.weight[:, cs: cs + 2] = 0.0
+    batch = _batch(model)
+    batch["speed"][:] = 25.0
+    r = model.observe(model.encode(batch), batch["applied_action"])
+    from wmgen.model.rssm import gaussian_kl
+
+    kl = gaussian_kl(r.posterior.detach(), r.prior).mean()
+    kl.backward()
+    grads = [p.grad.abs().sum() for p in model.policy.parameters() if p.grad is not None]
+    assert grads and sum(grads) > 0
+
+
+def test_grid_checkpoint_save_load_round_trip(tmp_path):
+    from wmgen.training.checkpoint import load_model, save_checkpoint
+
+    model = _model()
+    opt = torch.optim.Adam(model.parameters())
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    save_checkpoint(tmp_path / "run", model, opt, sched, 1, {}, {}, sensors=SENSOR_PRESETS["tiny"].to_dict())
+    loaded, _ = load_model(tmp_path / "run")
+    assert loaded.cfg == model.cfg
+    model.eval()  # as loaded: the attention's inference path rounds differently
+    batch = _batch(model)
+    with torch.no_grad():
+        ra = model.observe(model.encode(batch), batch["applied_action"], sample=False)
+        rb = loaded.observe(loaded.encode(batch), batch["applied_action"], sample=False)
+        assert torch.equal(ra.latents, rb.latents)
+        assert torch.equal(model.decode(ra).bev_logits, loaded.decode(rb).bev_logits)
+
+
+def test_layouts_are_config_and_the_vector_layout_is_unchanged():
+    vec = model_preset("tiny", SENSOR_PRESETS["tiny"])
+    assert vec.latent == "vector" and vec.latent_dim == vec.rssm.state_dim + vec.rssm.history_dim
+    assert model_preset("paper").latent == "vector"
+    d = model_preset("tiny-bev", SENSOR_PRESETS["tiny"]).to_dict()
+    assert WorldModelConfig.from_dict(d).grid == GridConfig(**{**d["grid"], "heights": tuple(d["grid"]["heights"])})
+    old = vec.to_dict()
+    for key in ("latent", "grid", "cameras", "range_beams", "range_max_m", "bev_resolution", "bev_ego_row"):
+        old.pop(key)
+    assert WorldModelConfig.from_dict(old).latent == "vector"  # configs written before the grid load
+    with pytest.raises(ValueError, match="model.latent"):
+        model_preset("tiny", latent="grid")
+    with pytest.raises(ValueError, match="cameras"):
+        WorldModel(model_preset("tiny-bev"))  # no sensors: no camera geometry for the lift
+
+
+def test_a_decoder_that_does_not_take_grids_says_so():
+    from wmgen.decoders.base import Decoder
+
+    class VectorOnly(Decoder):
+        name = "vector-only"
+        layouts = ("vector",)
+
+    spec = _model().decoder_spec()
+    assert spec.layout == "bev"
+    with pytest.raises(ValueError, match=r"vector-only decoder accepts the state layouts \('vector',\), not 'bev'"):
+        VectorOnly(spec, None)
+
+
+# ---------------------------------------------------------------------- the commands, on a grid checkpoint
+
+
+@pytest.fixture(scope="module")
+def grid_checkpoint(tiny_dataset, tmp_path_factory):
+    """A tiny-bev world model trained 2 steps on the tiny dataset (which records the range scan)."""
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    run = tmp_path_factory.mktemp("grid_ckpt") / "run"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny-bev", steps=2, batch_size=1, window=4,
+                      progress=False))
+    return run
+
+
+def test_grid_checkpoint_drives_decodes_and_is_checked_by_fidelity(grid_checkpoint, tmp_path):
+    import json
+
+    from wmgen.cli import main
+
+    assert json.loads((grid_checkpoint / "step_000002" / "config.json").read_text())["model"]["latent"] == "bev"
+    common = ["--checkpoint", str(grid_checkpoint), "--quiet"]
+    assert main(["eval", *common, "--scenarios", "highway", "--seeds", "1", "--episodes", "1", "--steps", "6",
+                 "--disturb", "30@2:2", "--workers", "0", "--out", str(tmp_path / "eval.json")]) == 0
+    assert main(["decode", *common, "--scenario", "highway", "--seed", "4", "--frames", "5", "--warmup", "3",
+                 "--horizon", "3", "--imagine", "push:30@1-2", "--out", str(tmp_path / "dec")]) == 0
+    assert json.loads((tmp_path / "dec" / "summary.json").read_text())
+    out = tmp_path / "fid.json"
+    assert main(["fidelity", *common, "--scenarios", "highway", "--seeds", "1", "--starts-per-drive", "1",
+                 "--plans", "replay,push-left", "--horizons", "0,0.5", "--warmup", "4", "--workers", "0",
+                 "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["forks"] == 2 and len(result["fork_records"]) == 2

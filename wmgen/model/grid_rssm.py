@@ -1,0 +1,302 @@
+"""The scene-grid layout of the state (``WorldModelConfig.latent = "bev"``).
+
+Per step t, every tensor an ego-centred grid (N, C, Gh, Gw) (``wmgen.model.grid``):
+
+  L_t  = lift(camera features_t) ⊕ range scan_t ⊕ route_t ⊕ cell positions      (``GridEncoder``)
+  H̃_t  = warp(H_{t-1}, ego-motion t-1→t)       observing: the recorded motion
+  H̄_t  = warp(H_{t-1}, bicycle(a_{t-1}, v_{t-1})) the prior's: the policy's action moves the world
+  q_t  = conv(L_t, H̃_t, a*_{t-1}, v_t, o_t)       posterior; o_t the paper's scene vector, broadcast
+  p_t  = conv(H̄_t, a_{t-1}, v_t)                 prior
+  H_t  = ConvGRU(H̃_t, s_t)                        history
+  a_t  = π(strided conv(s_t, H̃_t), v_t)           policy
+
+Outside the model the state, history and their Gaussians are flat vectors (N, C·Gh·Gw), so
+rollouts, latent states and decoders keep one shape for both layouts; ``unflat``/``flat``
+convert. The camera features are sampled at each cell's points at a few heights through the
+known intrinsics and extrinsics (no learned depth) from a stride-4 map: a small convolutional
+stem beside the ViT's patch tokens, which alone are too coarse for a car a few pixels wide.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from wmgen.model.encoder import SPEED_SCALE, EncoderConfig, PerceptionEncoder
+from wmgen.model.grid import GridConfig, GridGeometry, bev_points, bicycle, planar_motion
+from wmgen.model.rssm import Gaussian, _call
+
+
+def flat(x: torch.Tensor) -> torch.Tensor:
+    """(N, C, Gh, Gw) → (N, C·Gh·Gw)."""
+    return x.flatten(1)
+
+
+def unflat(x: torch.Tensor, channels: int, cfg: GridConfig) -> torch.Tensor:
+    """(..., C·Gh·Gw) → (N, C, Gh, Gw), every leading dimension folded into N."""
+    return x.reshape(-1, channels, cfg.rows, cfg.cols)
+
+
+@dataclass
+class GridObservation:
+    """What the encoder gives the grid filter for a sequence: lifted inputs (B, T, F, Gh, Gw),
+    the paper's scene vector o_t (B, T, O), recorded ego-motion (B, T, 6) and speed (B, T, 1).
+    Indexing (``obs[:, t]``, ``obs[:, :w]``) indexes every field alike."""
+
+    lifted: torch.Tensor
+    scene: torch.Tensor
+    ego_motion: torch.Tensor
+    speed: torch.Tensor
+
+    def __getitem__(self, index) -> "GridObservation":
+        return GridObservation(self.lifted[index], self.scene[index], self.ego_motion[index], self.speed[index])
+
+    def unbind_time(self) -> list["GridObservation"]:
+        """The T single-step observations of a (B, T, ...) sequence."""
+        fields = [x.unbind(1) for x in (self.lifted, self.scene, self.ego_motion, self.speed)]
+        return [GridObservation(*parts) for parts in zip(*fields)]
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.scene.shape[:-1]
+
+
+def _norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(4, channels), channels)
+
+
+class ConvStem(nn.Module):
+    """RGB (N, 3, H, W) in [0, 1] → stride-4 feature map (N, C, H/4, W/4)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        half = max(channels // 2, 8)
+        self.net = nn.Sequential(
+            nn.Conv2d(3, half, 3, stride=2, padding=1), nn.GELU(),
+            nn.Conv2d(half, channels, 3, stride=2, padding=1), _norm(channels), nn.GELU(),
+            nn.Conv2d(channels, channels, 3, padding=1),
+        )
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return self.net(rgb * 2.0 - 1.0)
+
+
+class GridEncoder(nn.Module):
+    """Cameras, range scan and route → lifted grid inputs, beside the paper's scene vector."""
+
+    def __init__(self, encoder: EncoderConfig, cfg: GridConfig, image_size: int, bev_size: int,
+                 bev_resolution: float, bev_ego_row: float, range_beams: int, range_max_m: float) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.geometry = GridGeometry(cfg)
+        f = cfg.feature_channels
+        self.stem = ConvStem(f)
+        self.token_map = nn.Conv2d(encoder.dim, f, 1)  # ViT patch tokens → the stem's channels
+        k = len(cfg.heights)
+        self.lift_mix = nn.Sequential(nn.Conv2d(k * f + k, f, 1), _norm(f), nn.GELU())
+        self.range_beams, self.range_max_m = range_beams, range_max_m
+        self.image_size = image_size
+        # route raster (BEV geometry) → cells: the cell centres as BEV pixel coordinates
+        pts = GridGeometry(cfg).centres
+        col = bev_size / 2.0 - pts[..., 1] / bev_resolution
+        row = bev_ego_row * bev_size - pts[..., 0] / bev_resolution
+        uv = torch.stack([2 * col / bev_size - 1, 2 * row / bev_size - 1], dim=-1)
+        self.register_buffer("route_uv", uv[None], persistent=False)  # (1, Gh, Gw, 2)
+        self.route_pool = max(1, round(cfg.cell_m / bev_resolution))
+        self.register_buffer("coords", GridGeometry(cfg).coordinates()[None], persistent=False)
+
+    @property
+    def out_channels(self) -> int:
+        return self.cfg.feature_channels + 1 + 3 + 2 + 2  # lifted, seen, range (3), route (2), position (2)
+
+    def lift(self, rgb: torch.Tensor, tokens: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor
+             ) -> torch.Tensor:
+        """rgb (B, T, NCAM, 3, H, W), patch tokens (B, T, NCAM, N, D) → (B·T, F + 1, Gh, Gw)."""
+        b, t, ncam, _, h, w = rgb.shape
+        feats = self.stem(rgb.flatten(0, 2))  # (B·T·NCAM, F, H/4, W/4)
+        side = int(round(tokens.shape[3] ** 0.5))
+        tok = tokens.flatten(0, 2).transpose(1, 2).reshape(-1, tokens.shape[-1], side, side)
+        feats = feats + F.interpolate(self.token_map(tok), size=feats.shape[-2:], mode="bilinear", align_corners=False)
+        uv, valid = self.geometry.lift_points(intrinsics, extrinsics, h, w)  # (B, NCAM, K·Gh, Gw, 2)
+        uv = uv[:, None].expand(-1, t, -1, -1, -1, -1).flatten(0, 2)  # (B·T·NCAM, K·Gh, Gw, 2)
+        valid = valid[:, None].expand(-1, t, -1, -1, -1).flatten(0, 2).to(feats)  # (B·T·NCAM, K·Gh, Gw)
+        sampled = F.grid_sample(feats, uv, mode="bilinear", padding_mode="zeros", align_corners=False)
+        c, k = self.cfg, len(self.cfg.heights)
+        sampled = (sampled * valid[:, None]).reshape(b * t, ncam, -1, k, c.rows, c.cols)
+        seen = valid.reshape(b * t, ncam, k, c.rows, c.cols).sum(1)  # (B·T, K, Gh, Gw) cameras seeing each point
+        lifted = sampled.sum(1) / seen.clamp_min(1.0)[:, None]  # mean over the cameras that see it
+        lifted = self.lift_mix(torch.cat([lifted.flatten(1, 2), seen.clamp(max=1.0)], 1))
+        return torch.cat([lifted, (seen.amax(1, keepdim=True) > 0).to(lifted)], 1)
+
+    def forward(self, batch: dict, pe: PerceptionEncoder) -> GridObservation:
+        """A batch of the episode dataset (and optionally ``prev_rgb`` (B, NCAM, 3, H, W), the
+        frame before the first) → the grid inputs; ``pe`` is the paper's encoder (its ViT tokens
+        are lifted, its scene vector o_t is broadcast into the posterior)."""
+        rgb, route, speed = batch["rgb"], batch["route"], batch["speed"]
+        b, t = rgb.shape[:2]
+        tokens = pe.frame_tokens(rgb, batch["intrinsics"], batch["extrinsics"])  # (B, T, NCAM·(1+N), D)
+        first = tokens[:, :1]
+        if batch.get("prev_rgb") is not None:
+            first = pe.frame_tokens(batch["prev_rgb"][:, None], batch["intrinsics"], batch["extrinsics"])
+        prev = torch.cat([first, tokens[:, :-1]], dim=1)
+        scene = pe.scene_vector(tokens.flatten(0, 1), prev.flatten(0, 1)).reshape(b, t, -1)
+        scene = scene + pe.context(route, speed, batch["ego_motion"], extra=batch.get("extra"))
+        ncam = rgb.shape[2]
+        patches = tokens.reshape(b, t, ncam, -1, tokens.shape[-1])[:, :, :, 1:]  # drop the class token
+        parts = [self.lift(rgb, patches, batch["intrinsics"], batch["extrinsics"])]
+        if self.range_beams:
+            if "range" not in batch:
+                raise ValueError(f"the model reads a {self.range_beams}-beam range scan (range_beams) but the batch "
+                                 "has none: collect the data with a sensor preset that has the range sensor")
+            rng, rate = batch["range"].flatten(0, 1), batch["range_rate"].flatten(0, 1)
+            if rng.shape[-1] != self.range_beams:
+                raise ValueError(f"range scan has {rng.shape[-1]} beams, the model was built for {self.range_beams}")
+            parts.append(self.geometry.range_raster(rng, rate, self.range_max_m))
+        else:
+            parts.append(rgb.new_zeros(b * t, 3, self.cfg.rows, self.cfg.cols))
+        r = route.flatten(0, 1)  # (B·T, 1, Hb, Wb)
+        if self.route_pool > 1:
+            r = F.avg_pool2d(r, self.route_pool, ceil_mode=True)
+        known = torch.ones_like(r)
+        uv = self.route_uv.expand(b * t, -1, -1, -1)
+        parts.append(F.grid_sample(torch.cat([r, known], 1), uv, align_corners=False))
+        parts.append(self.coords.expand(b * t, -1, -1, -1))
+        lifted = torch.cat(parts, 1).reshape(b, t, self.out_channels, self.cfg.rows, self.cfg.cols)
+        return GridObservation(lifted, scene, batch["ego_motion"], speed)
+
+
+class ConvGaussianHead(nn.Module):
+    """Convolutions over a grid → per-cell diagonal Gaussian (mean, std = softplus + min_std)."""
+
+    def __init__(self, cin: int, hidden: int, cout: int, min_std: float, context_dim: int = 0,
+                 init_std: float | None = None) -> None:
+        super().__init__()
+        self.inp = nn.Conv2d(cin, hidden, 3, padding=1)
+        self.context = nn.Linear(context_dim, hidden) if context_dim else None
+        self.body = nn.Sequential(
+            _norm(hidden), nn.SiLU(), nn.Conv2d(hidden, hidden, 3, padding=2, dilation=2),
+            _norm(hidden), nn.SiLU(), nn.Conv2d(hidden, hidden, 3, padding=1),
+            _norm(hidden), nn.SiLU(),
+        )
+        self.out = nn.Conv2d(hidden, 2 * cout, 3, padding=1)
+        self.min_std = min_std
+        if init_std is not None:
+            x = torch.tensor(init_std - min_std)
+            with torch.no_grad():
+                self.out.bias[cout:] = x + torch.log(-torch.expm1(-x))
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> Gaussian:
+        y = self.inp(x)
+        if self.context is not None:
+            y = y + self.context(context)[:, :, None, None]
+        mean, raw = self.out(self.body(y)).chunk(2, dim=1)
+        return Gaussian(flat(mean), flat(F.softplus(raw) + self.min_std))
+
+
+class ConvGRU(nn.Module):
+    """DreamerV3's GRU cell with convolutions: one 3×3 conv over [x, h] to 3C, GroupNorm,
+    update-gate bias −1, the reset gate scales the candidate."""
+
+    def __init__(self, input_channels: int, hidden_channels: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(input_channels + hidden_channels, 3 * hidden_channels, 3, padding=1, bias=False)
+        self.norm = nn.GroupNorm(3, 3 * hidden_channels)
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        reset, cand, update = self.norm(self.conv(torch.cat([x, h], 1))).chunk(3, dim=1)
+        cand = torch.tanh(torch.sigmoid(reset) * cand)
+        update = torch.sigmoid(update - 1.0)
+        return update * cand + (1.0 - update) * h
+
+
+class GridRSSM(nn.Module):
+    """History, posterior and prior over the grid. Inputs and outputs are flat (N, C·Gh·Gw)."""
+
+    def __init__(self, cfg: GridConfig, obs_channels: int, scene_dim: int, min_std: float,
+                 init_std: float | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.geometry = GridGeometry(cfg)
+        cs, ch, hid = cfg.state_channels, cfg.history_channels, cfg.hidden_channels
+        self.posterior_head = ConvGaussianHead(obs_channels + ch + 3, hid, cs, min_std, scene_dim, init_std)
+        self.prior_head = ConvGaussianHead(ch + 3 + 2, hid, cs, min_std, 0, init_std)
+        self.gru = ConvGRU(cs, ch)
+        self.register_buffer("coords", self.geometry.coordinates()[None], persistent=False)
+
+    def _broadcast(self, action: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """(N, 2), (N, 1) → (N, 3, Gh, Gw) constant planes."""
+        c = self.cfg
+        return torch.cat([action, speed / SPEED_SCALE], -1)[:, :, None, None].expand(-1, -1, c.rows, c.cols)
+
+    def warp(self, h: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """Flat history (N, Ch·G) moved into the next ego frame by ``motion`` (N, 3)."""
+        return flat(self.geometry.warp(unflat(h, self.cfg.history_channels, self.cfg), motion))
+
+    def observed_motion(self, ego_motion: torch.Tensor) -> torch.Tensor:
+        return planar_motion(ego_motion)
+
+    def imagined_motion(self, action: torch.Tensor, speed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return bicycle(action, speed)
+
+    def history(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """H_t = ConvGRU(H̃_t, s_t): both flat, H̃_t already in frame t."""
+        c = self.cfg
+        return flat(self.gru(unflat(s, c.state_channels, c), unflat(h, c.history_channels, c)))
+
+    def posterior(self, obs: GridObservation, h: torch.Tensor, action: torch.Tensor) -> Gaussian:
+        """q(s_t | L_t, H̃_t, a*_{t-1}, v_t, o_t); ``obs`` one time step (N, ...)."""
+        c = self.cfg
+        x = torch.cat([obs.lifted, unflat(h, c.history_channels, c), self._broadcast(action, obs.speed)], 1)
+        return self.posterior_head(x, obs.scene)
+
+    def prior(self, h: torch.Tensor, action: torch.Tensor, speed: torch.Tensor, frozen: bool = False) -> Gaussian:
+        """p(s_t | H̄_t, a_{t-1}, v_t): H̄_t already moved by the bicycle of a_{t-1}. ``frozen``:
+        the prior's weights get no gradient from this call; its inputs still do."""
+        c = self.cfg
+        hh = unflat(h, c.history_channels, c)
+        x = torch.cat([hh, self._broadcast(action, speed), self.coords.expand(hh.shape[0], -1, -1, -1)], 1)
+        return _call(self.prior_head, frozen, x)
+
+
+class GridPolicy(nn.Module):
+    """(s_t, H̃_t) grids → two strided convolutions → with the speed, an MLP → tanh action."""
+
+    def __init__(self, cfg: GridConfig, hidden_dim: int, layers: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        pc = cfg.policy_channels
+        self.convs = nn.Sequential(
+            nn.Conv2d(cfg.state_channels + cfg.history_channels, pc, 3, stride=2, padding=1), nn.SiLU(),
+            nn.Conv2d(pc, pc, 3, stride=2, padding=1), nn.SiLU(),
+        )
+        cells = ((cfg.rows + 3) // 4) * ((cfg.cols + 3) // 4)
+        sizes = [pc * cells + 1] + [hidden_dim] * (layers - 1) + [2]
+        mods: list[nn.Module] = []
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            mods.append(nn.Linear(a, b))
+            if i < len(sizes) - 2:
+                mods.append(nn.ReLU())
+        self.mlp = nn.Sequential(*mods)
+
+    def forward(self, s: torch.Tensor, h: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        c = self.cfg
+        x = torch.cat([unflat(s, c.state_channels, c), unflat(h, c.history_channels, c)], 1)
+        x = self.convs(x).flatten(1)
+        return torch.tanh(self.mlp(torch.cat([x, speed / SPEED_SCALE], -1)))
+
+
+def grid_layout(cfg: GridConfig, bev_size: int, bev_resolution: float, bev_ego_row: float,
+                cameras: list) -> dict:
+    """The grid's geometry as a decoder needs it (``DecoderSpec.grid``): plain JSON numbers."""
+    return {
+        "cell_m": cfg.cell_m, "ahead_m": cfg.ahead_m, "behind_m": cfg.behind_m, "side_m": cfg.side_m,
+        "state_channels": cfg.state_channels, "history_channels": cfg.history_channels,
+        "bev_resolution": bev_resolution, "bev_ego_row": bev_ego_row, "cameras": cameras,
+    }
+
+
+__all__ = ["GridObservation", "GridEncoder", "GridRSSM", "GridPolicy", "ConvGRU", "flat", "unflat",
+           "grid_layout", "bev_points"]
