@@ -52,7 +52,7 @@ def test_car_to_the_left_is_read_by_beam_a_quarter_round():
 
 def test_empty_scene_and_far_cars_read_max_range_and_zero_rate():
     for sc in (scene(), scene(vehicles_ego=[(140.0, 0.0, 0.0, *CAR)])):
-        out = _scan(sc, RangeSensorConfig())
+        out = _scan(sc, RangeSensorConfig(max_range_m=100.0))
         assert (out["range"] == 100.0).all() and (out["range_rate"] == 0.0).all()
 
 
@@ -266,7 +266,7 @@ def test_lookahead_counts_a_leader_as_returned_only_where_a_beam_lands_on_it():
     spec = importlib.util.spec_from_file_location("expert_lookahead", path)
     look = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(look)
-    cfg = RangeSensorConfig()
+    cfg = RangeSensorConfig(max_range_m=100.0)
     sc = scene(vehicles_ego=[(60.0, 0.5, 0.0, *CAR), (40.0, 6.0, 0.0, *CAR)])
     assert look.leader_row(sc, 2) == 0
     assert look.scan_returns(cfg, sc, 0, np.random.default_rng(0))
