@@ -49,7 +49,18 @@ def synthetic_batch(cfg, batch: int, window: int = 12, device: str = "cpu") -> d
         "intrinsics": torch.tensor(cam.intrinsics(), dtype=torch.float32).expand(batch, n, 3, 3).contiguous(),
         "extrinsics": torch.tensor(cam.extrinsics(), dtype=torch.float32).expand(batch, n, 4, 4).contiguous(),
     }
+    if cfg.range_beams:  # the range scan a grid model reads
+        b["range"] = torch.rand(batch, window, cfg.range_beams, generator=g) * cfg.range_max_m
+        b["range_rate"] = torch.randn(batch, window, cfg.range_beams, generator=g)
     return {k: v.to(device) for k, v in b.items()}
+
+
+def preset_config(preset: str):
+    """The model preset fitted to its sensor preset (``tiny-bev`` → ``tiny``'s sensors)."""
+    from wmgen.model.presets import model_preset
+    from wmgen.sim.config import SENSOR_PRESETS
+
+    return model_preset(preset, SENSOR_PRESETS[preset.removesuffix("-bev")])
 
 
 def param_counts(model: WorldModel) -> dict:
@@ -59,6 +70,7 @@ def param_counts(model: WorldModel) -> dict:
     return {
         "featurizer": count(model.encoder.featurizer),
         "encoder_rest": count(model.encoder) - count(model.encoder.featurizer),
+        "grid_encoder": count(model.grid_encoder) if hasattr(model, "grid_encoder") else 0,
         "rssm": count(model.rssm),
         "policy": count(model.policy),
         "decoder": count(model.decoder),
@@ -69,7 +81,7 @@ def param_counts(model: WorldModel) -> dict:
 def measure_training(preset: str, threads: int, batch: int, steps: int, device: str = "cpu") -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    cfg = MODEL_PRESETS[preset]
+    cfg = preset_config(preset)
     model = WorldModel(cfg).to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     data = synthetic_batch(cfg, batch, device=device)
@@ -98,7 +110,7 @@ def measure_training(preset: str, threads: int, batch: int, steps: int, device: 
 
 def measure_deploy(preset: str, threads: int, steps: int = 200) -> dict:
     torch.set_num_threads(threads)
-    cfg = MODEL_PRESETS[preset]
+    cfg = preset_config(preset)
     model = WorldModel(cfg).eval()
     b = synthetic_batch(cfg, 1, window=1)
     state = model.initial(1)
@@ -106,8 +118,9 @@ def measure_deploy(preset: str, threads: int, steps: int = 200) -> dict:
     times = []
     for i in range(steps + 10):
         t0 = time.perf_counter()
+        scan = (b["range"][:, 0], b["range_rate"][:, 0]) if "range" in b else (None, None)
         _, state = model.act(state, b["rgb"][:, 0], prev, b["route"][:, 0], b["speed"][:, 0],
-                             b["ego_motion"][:, 0], b["intrinsics"], b["extrinsics"])
+                             b["ego_motion"][:, 0], b["intrinsics"], b["extrinsics"], *scan)
         if i >= 10:
             times.append(time.perf_counter() - t0)
     return {"preset": preset, "threads": threads, "median_ms": 1e3 * statistics.median(times),
@@ -168,7 +181,7 @@ def main() -> None:
             d = in_subprocess("measure_deploy", preset, threads)
             result["deploy"].append(d)
             print(f"deploy {preset:6s} {threads} thr: median {d['median_ms']:.2f} ms, p90 {d['p90_ms']:.2f} ms")
-    result["params"] = {p: param_counts(WorldModel(MODEL_PRESETS[p])) for p in MODEL_PRESETS}
+    result["params"] = {p: param_counts(WorldModel(preset_config(p))) for p in MODEL_PRESETS}
     for p, c in result["params"].items():
         print(f"params {p:6s} " + "  ".join(f"{k} {v / 1e6:.2f}M" for k, v in c.items()))
     if args.ddp:

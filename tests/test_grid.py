@@ -267,3 +267,25 @@ def test_grid_checkpoint_drives_decodes_and_is_checked_by_fidelity(grid_checkpoi
                  "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["forks"] == 2 and len(result["fork_records"]) == 2
+
+
+def test_deployment_reuses_the_last_frames_tokens_without_changing_the_action():
+    model = _model().eval()
+    batch = _batch(model, b=1, t=3)
+    k, e = batch["intrinsics"], batch["extrinsics"]
+
+    def step(state, t):
+        return model.act(state, batch["rgb"][:, t], batch["rgb"][:, max(t - 1, 0)], batch["route"][:, t],
+                         batch["speed"][:, t], batch["ego_motion"][:, t], k, e, batch["range"][:, t],
+                         batch["range_rate"][:, t])
+
+    with torch.no_grad():
+        cached = model.initial(1)
+        for t in range(3):
+            a_cached, cached = step(cached, t)
+            assert cached.frame_tokens is not None
+        fresh = model.initial(1)
+        for t in range(3):
+            a_fresh, fresh = step(fresh, t)
+            fresh.frame_tokens = None  # recomputed from prev_rgb every step
+    assert torch.allclose(a_cached, a_fresh, atol=1e-6)

@@ -132,14 +132,20 @@ class GridEncoder(nn.Module):
         return torch.cat([lifted, (seen.amax(1, keepdim=True) > 0).to(lifted)], 1)
 
     def forward(self, batch: dict, pe: PerceptionEncoder) -> GridObservation:
-        """A batch of the episode dataset (and optionally ``prev_rgb`` (B, NCAM, 3, H, W), the
-        frame before the first) → the grid inputs; ``pe`` is the paper's encoder (its ViT tokens
-        are lifted, its scene vector o_t is broadcast into the posterior)."""
+        """A batch of the episode dataset → the grid inputs; ``pe`` is the paper's encoder (its ViT
+        tokens are lifted, its scene vector o_t is broadcast into the posterior). Optional keys:
+        ``prev_rgb`` (B, NCAM, 3, H, W), the frame before the first, or ``prev_tokens`` (B, 1, L, D),
+        its tokens already computed; ``tokens`` (B, T, L, D), the frames' own (deployment passes them
+        on from step to step so that each frame goes through the ViT once)."""
         rgb, route, speed = batch["rgb"], batch["route"], batch["speed"]
         b, t = rgb.shape[:2]
-        tokens = pe.frame_tokens(rgb, batch["intrinsics"], batch["extrinsics"])  # (B, T, NCAM·(1+N), D)
+        tokens = batch.get("tokens")
+        if tokens is None:
+            tokens = pe.frame_tokens(rgb, batch["intrinsics"], batch["extrinsics"])  # (B, T, NCAM·(1+N), D)
         first = tokens[:, :1]
-        if batch.get("prev_rgb") is not None:
+        if batch.get("prev_tokens") is not None:
+            first = batch["prev_tokens"]
+        elif batch.get("prev_rgb") is not None:
             first = pe.frame_tokens(batch["prev_rgb"][:, None], batch["intrinsics"], batch["extrinsics"])
         prev = torch.cat([first, tokens[:, :-1]], dim=1)
         scene = pe.scene_vector(tokens.flatten(0, 1), prev.flatten(0, 1)).reshape(b, t, -1)

@@ -66,17 +66,23 @@ MODEL_PRESETS: dict[str, WorldModelConfig] = {
         image_size=224, bev_size=192,
     ),
 }
-# The grid's KL is a per-cell mean (the reconstruction terms are per-pixel means), so it keeps the
-# paper's weight and gradient paths; the posterior's side is a tenth of the prior's.
+# The grid's KL is a per-cell mean (the reconstruction terms are per-pixel means). As in the vector
+# ``small`` preset it trains the prior and, through the warp, the policy, not the representation
+# (history_kl_grad 0, the posterior's side at 0.001), and the posterior starts at σ 0.2. Overfitting
+# four training windows, the decoded vehicle IoU after 160 steps is 0.63 with these settings and 0.71
+# with no KL; with the posterior's side at 0.1 and the KL's gradient into the history it was 0.00
+# after 120.
+_GRID_LOSS = LossConfig(decode_frames=4, action_weight=10.0, kl_weight=1.0, kl_dyn=0.5, kl_rep=0.001,
+                        free_nats=0.5, history_kl_grad=0.0)
 MODEL_PRESETS["tiny-bev"] = replace(
-    MODEL_PRESETS["tiny"], latent="bev",
+    MODEL_PRESETS["tiny"], latent="bev", loss=_GRID_LOSS, rssm=replace(MODEL_PRESETS["tiny"].rssm, init_std=0.2),
     grid=GridConfig(cell_m=4.0, ahead_m=32.0, behind_m=8.0, side_m=16.0, state_channels=4, history_channels=8,
                     hidden_channels=8, feature_channels=8, heights=(0.5, 1.5), policy_channels=4),
     decoder_config={"style_dim": 32, "base_channels": 32, "min_channels": 16, "grid_channels": 8},
 )
 MODEL_PRESETS["small-bev"] = replace(
-    MODEL_PRESETS["small"], latent="bev", grid=GridConfig(),
-    loss=LossConfig(decode_frames=4, action_weight=10.0, kl_weight=1.0, kl_dyn=0.5, kl_rep=0.1, free_nats=0.5),
+    MODEL_PRESETS["small"], latent="bev", grid=GridConfig(), loss=_GRID_LOSS,
+    rssm=replace(MODEL_PRESETS["small"].rssm, init_std=0.2),
     decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16, "grid_channels": 32,
                     "skip": True, "equalized_lr": False, "data_prior": True, "appearance_dim": 8},
 )

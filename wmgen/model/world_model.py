@@ -313,6 +313,9 @@ class LatentState:
     state: torch.Tensor  # (B, S)
     action: torch.Tensor  # (B, 2)
     speed: torch.Tensor | None = None  # (B, 1) m/s
+    # deployment of the grid layout: the last frame's ViT tokens (B, 1, L, D), the next step's
+    # motion cue, so that each frame goes through the featurizer once
+    frame_tokens: torch.Tensor | None = None
 
     def detach(self) -> "LatentState":
         speed = None if self.speed is None else self.speed.detach()
@@ -320,7 +323,8 @@ class LatentState:
 
     def index(self, i) -> "LatentState":
         speed = None if self.speed is None else self.speed[i]
-        return LatentState(self.history[i], self.state[i], self.action[i], speed)
+        tokens = None if self.frame_tokens is None else self.frame_tokens[i]
+        return LatentState(self.history[i], self.state[i], self.action[i], speed, tokens)
 
 
 @dataclass
@@ -652,16 +656,17 @@ class WorldModel(nn.Module):
         read by a grid model built with ``range_beams``.
         """
         if self.grid:
+            tokens = self.encoder.frame_tokens(rgb[:, None], intrinsics, extrinsics)  # (B, 1, L, D)
             batch = {"rgb": rgb[:, None], "route": route[:, None], "speed": speed[:, None],
                      "ego_motion": ego_motion[:, None], "intrinsics": intrinsics, "extrinsics": extrinsics,
-                     "prev_rgb": prev_rgb}
+                     "tokens": tokens, "prev_rgb": prev_rgb, "prev_tokens": state.frame_tokens}
             if range_scan is not None:
                 batch["range"], batch["range_rate"] = range_scan[:, None], range_rate[:, None]
             o = self.encode(batch)[:, 0]
             h_obs = self.rssm.warp(state.history, planar_motion(ego_motion))
             s = self.rssm.posterior(o, h_obs, state.action).mean
             a = self.policy(s, h_obs, speed)
-            return a, LatentState(self.rssm.history(h_obs, s), s, a, speed)
+            return a, LatentState(self.rssm.history(h_obs, s), s, a, speed, tokens)
         obs = self.encoder(
             rgb[:, None], route[:, None], speed[:, None], ego_motion[:, None], intrinsics, extrinsics,
             prev_rgb=prev_rgb,
