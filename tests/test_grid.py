@@ -289,3 +289,34 @@ def test_deployment_reuses_the_last_frames_tokens_without_changing_the_action():
             a_fresh, fresh = step(fresh, t)
             fresh.frame_tokens = None  # recomputed from prev_rgb every step
     assert torch.allclose(a_cached, a_fresh, atol=1e-6)
+
+
+def test_viewer_steers_a_grid_model_and_a_push_turns_the_imagined_world(grid_checkpoint, tiny_dataset):
+    from wmgen.training.checkpoint import load_model
+    from wmgen.viewer.app import Command, ViewerSession
+
+    model, meta = load_model(grid_checkpoint)
+    s = ViewerSession(model, {"stylegan": model.decoder}, meta["sensors"], warmup=4)
+    s.start_recorded(tiny_dataset, 0)
+    left = s.step(Command("manual", 30.0, 0.0))
+    left_bev = s.decoded()[1]
+    s.reset()
+    right = s.step(Command("manual", -30.0, 0.0))
+    assert left.kind == right.kind == "imagined" and np.isfinite(left.kl)
+    # the history the next step is conditioned on moved with the ego: the two pushes differ in it
+    assert not torch.allclose(left.history, right.history)
+    assert left_bev.shape == s.decoded()[1].shape
+
+
+def test_the_small_bev_preset_is_the_shipped_grid_models_config():
+    """`wmgen train --preset small-bev` builds exactly checkpoints/small-bev-wm's network and loss."""
+    import json
+    from pathlib import Path
+
+    from wmgen.sim.config import SensorConfig
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "small-bev-wm" / "config.json"
+    if not path.is_file():
+        pytest.skip(f"{path} is not in this checkout")
+    saved = json.loads(path.read_text())
+    assert model_preset("small-bev", SensorConfig.from_dict(saved["sensors"])) == WorldModelConfig.from_dict(saved["model"])
