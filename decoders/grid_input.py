@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-
 from wmgen.decoders.base import DecoderSpec
+
 from wmgen.model.grid import GridConfig, GridGeometry, bev_points
 
 

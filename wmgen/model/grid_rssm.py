@@ -27,6 +27,7 @@ from torch import nn
 
 from wmgen.model.encoder import SPEED_SCALE, EncoderConfig, PerceptionEncoder
 from wmgen.model.grid import GridConfig, GridGeometry, bev_points, bicycle, planar_motion
+from wmgen.model.policy import relu_mlp
 from wmgen.model.rssm import Gaussian, _call
 
 
@@ -51,10 +52,10 @@ class GridObservation:
     ego_motion: torch.Tensor
     speed: torch.Tensor
 
-    def __getitem__(self, index) -> "GridObservation":
+    def __getitem__(self, index) -> GridObservation:
         return GridObservation(self.lifted[index], self.scene[index], self.ego_motion[index], self.speed[index])
 
-    def unbind_time(self) -> list["GridObservation"]:
+    def unbind_time(self) -> list[GridObservation]:
         """The T single-step observations of a (B, T, ...) sequence."""
         fields = [x.unbind(1) for x in (self.lifted, self.scene, self.ego_motion, self.speed)]
         return [GridObservation(*parts) for parts in zip(*fields)]
@@ -117,7 +118,7 @@ class GridEncoder(nn.Module):
         """rgb (B, T, NCAM, 3, H, W), patch tokens (B, T, NCAM, N, D) → (B·T, F + 1, Gh, Gw)."""
         b, t, ncam, _, h, w = rgb.shape
         feats = self.stem(rgb.flatten(0, 2))  # (B·T·NCAM, F, H/4, W/4)
-        side = int(round(tokens.shape[3] ** 0.5))
+        side = round(tokens.shape[3] ** 0.5)  # the ViT's square patch grid
         tok = tokens.flatten(0, 2).transpose(1, 2).reshape(-1, tokens.shape[-1], side, side)
         feats = feats + F.interpolate(self.token_map(tok), size=feats.shape[-2:], mode="bilinear", align_corners=False)
         uv, valid = self.geometry.lift_points(intrinsics, extrinsics, h, w)  # (B, NCAM, K·Gh, Gw, 2)
@@ -279,13 +280,7 @@ class GridPolicy(nn.Module):
             nn.Conv2d(pc, pc, 3, stride=2, padding=1), nn.SiLU(),
         )
         cells = ((cfg.rows + 3) // 4) * ((cfg.cols + 3) // 4)
-        sizes = [pc * cells + 1] + [hidden_dim] * (layers - 1) + [2]
-        mods: list[nn.Module] = []
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-            mods.append(nn.Linear(a, b))
-            if i < len(sizes) - 2:
-                mods.append(nn.ReLU())
-        self.mlp = nn.Sequential(*mods)
+        self.mlp = relu_mlp([pc * cells + 1] + [hidden_dim] * (layers - 1) + [2])
 
     def forward(self, s: torch.Tensor, h: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
         c = self.cfg
@@ -304,5 +299,14 @@ def grid_layout(cfg: GridConfig, bev_size: int, bev_resolution: float, bev_ego_r
     }
 
 
-__all__ = ["GridObservation", "GridEncoder", "GridRSSM", "GridPolicy", "ConvGRU", "flat", "unflat",
-           "grid_layout", "bev_points"]
+__all__ = [
+    "ConvGRU",
+    "GridEncoder",
+    "GridObservation",
+    "GridPolicy",
+    "GridRSSM",
+    "bev_points",
+    "flat",
+    "grid_layout",
+    "unflat",
+]

@@ -24,18 +24,22 @@ class PolicyConfig:
             raise ValueError(f"policy.layers must be >= 2, got {self.layers}")
 
 
+def relu_mlp(sizes: list[int]) -> nn.Sequential:
+    """Linear layers of the given widths with ReLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
 class DrivingPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig, state_dim: int, history_dim: int, action_dim: int = 2) -> None:
         super().__init__()
         self.cfg = cfg
         sizes = [state_dim + (history_dim if cfg.use_history else 0)]
-        sizes += [cfg.hidden_dim] * (cfg.layers - 1) + [action_dim]
-        layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-            layers.append(nn.Linear(a, b))
-            if i < len(sizes) - 2:
-                layers.append(nn.ReLU())
-        self.net = nn.Sequential(*layers)
+        self.net = relu_mlp(sizes + [cfg.hidden_dim] * (cfg.layers - 1) + [action_dim])
 
     def forward(self, s: torch.Tensor, h: torch.Tensor | None = None) -> torch.Tensor:
         x = torch.cat([s, h], dim=-1) if self.cfg.use_history else s
