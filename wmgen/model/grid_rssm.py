@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from wmgen.model.encoder import SPEED_SCALE, EncoderConfig, PerceptionEncoder
-from wmgen.model.grid import GridConfig, GridGeometry, bev_points, bicycle, planar_motion
+from wmgen.model.grid import GridConfig, GridGeometry, bev_points
 from wmgen.model.policy import relu_mlp
 from wmgen.model.rssm import Gaussian, _call
 
@@ -101,13 +101,13 @@ class GridEncoder(nn.Module):
         self.range_beams, self.range_max_m = range_beams, range_max_m
         self.image_size = image_size
         # route raster (BEV geometry) → cells: the cell centres as BEV pixel coordinates
-        pts = GridGeometry(cfg).centres
+        pts = self.geometry.centres
         col = bev_size / 2.0 - pts[..., 1] / bev_resolution
         row = bev_ego_row * bev_size - pts[..., 0] / bev_resolution
         uv = torch.stack([2 * col / bev_size - 1, 2 * row / bev_size - 1], dim=-1)
         self.register_buffer("route_uv", uv[None], persistent=False)  # (1, Gh, Gw, 2)
         self.route_pool = max(1, round(cfg.cell_m / bev_resolution))
-        self.register_buffer("coords", GridGeometry(cfg).coordinates()[None], persistent=False)
+        self.register_buffer("coords", self.geometry.coordinates()[None], persistent=False)
 
     @property
     def out_channels(self) -> int:
@@ -241,12 +241,6 @@ class GridRSSM(nn.Module):
     def warp(self, h: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         """Flat history (N, Ch·G) moved into the next ego frame by ``motion`` (N, 3)."""
         return flat(self.geometry.warp(unflat(h, self.cfg.history_channels, self.cfg), motion))
-
-    def observed_motion(self, ego_motion: torch.Tensor) -> torch.Tensor:
-        return planar_motion(ego_motion)
-
-    def imagined_motion(self, action: torch.Tensor, speed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return bicycle(action, speed)
 
     def history(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """H_t = ConvGRU(H̃_t, s_t): both flat, H̃_t already in frame t."""
