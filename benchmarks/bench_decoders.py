@@ -12,7 +12,7 @@ decoder); each decoder decodes them and is scored against the real frames
 temporal consistency, and decode speed (frames/s, after one untimed warm-up call, with
 ``--threads`` torch threads). The BEV mIoU is also given over the cells the camera sees
 (``wmgen.sim.camera.bev_cells_in_view``: about half the small BEV; the rest, behind, beside
-and outside the field of view, a decoder can only infer; ``benchmarks/bev_visibility.py``). A decoder-free reference row predicts every frame as the
+and outside the field of view, a decoder can only infer; ``research/bev_visibility.py``). A decoder-free reference row predicts every frame as the
 episode's mean real frame and per-pixel majority BEV class (it sees the real frames, so
 it is a bar to clear, not a model). With ``--reference-data DIR`` (the training drives) two more:
 every frame predicted as one constant image, the mean frame and per-pixel majority BEV class of
@@ -26,7 +26,7 @@ real frame as its appearance reference (``wmgen decode`` does the same); one tha
 (``Decoder.uses_reference``: StyleGAN with ``appearance_dim`` > 0, diffusion) is also scored
 without it, on the latent alone, as a second row.
 
-Targets from the issue (a benchmark, not a test): StyleGAN PSNR >= 25 dB and BEV mIoU
+Quality targets (a benchmark, not a test): each decoder PSNR >= 25 dB and BEV mIoU
 >= 0.8 on held-out episodes.
 """
 
@@ -54,7 +54,7 @@ from wmgen.studio.quality import bev_iou, mean_metrics, reconstruction_metrics
 BASELINE = "reference: episode-mean frame (no model)"
 CONSTANT = "reference: training-set mean frame (no model)"
 GROUP = "reference: training mean frame of the drive's scenario + appearance (no model, given both)"
-TARGETS = {"psnr_db": 25.0, "bev_miou": 0.8}  # for stylegan, from the issue
+TARGETS = {"psnr_db": 25.0, "bev_miou": 0.8}  # what a decoder row must reach to be called met
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -110,10 +110,10 @@ def _constant_row(ep, drive: int, n: int, rgb: np.ndarray, bev: np.ndarray, view
 
 
 def bench(args: argparse.Namespace) -> dict:
-    from wmgen.training.checkpoint import load_model
+    from wmgen.model.pretrained import load_world_model
 
     torch.set_num_threads(args.threads)
-    model, meta = load_model(args.checkpoint)
+    model, meta = load_world_model(args.checkpoint)
     decoders = {
         "stylegan": resolve_decoder(model, "stylegan", args.stylegan, model_checkpoint=meta["path"])
     }
@@ -134,7 +134,7 @@ def bench(args: argparse.Namespace) -> dict:
     constant = mean_frame(sums) if sums else None
     groups = {key: mean_frame(sums, [key]) for key in sums} if sums else {}
     # the BEV cells the camera sees: the rest (behind, beside, outside the field of view) a
-    # decoder can only infer (benchmarks/bev_visibility.py)
+    # decoder can only infer (research/bev_visibility.py)
     view = bev_cells_in_view(SensorConfig.from_dict(Manifest.load(args.data).sensor_config))
     for i in ids:
         ep = load_recorded(args.data, i)
@@ -145,7 +145,7 @@ def bench(args: argparse.Namespace) -> dict:
             latents = warm_up(model, ep, n).latents  # (1, n, L)
         for name, dec_name, with_reference in runs:
             out, seconds = decode_timed(
-                decoders[dec_name], latents, args.steps_diffusion if dec_name == "diffusion" else None,
+                decoders[dec_name], latents, args.steps_diffusion if decoders[dec_name].takes_steps else None,
                 reference_frame(ep.rgb[0]) if with_reference else None,
             )
             rgb = out.rgb[0].permute(0, 1, 3, 4, 2).numpy()  # (n, NCAM, H, W, 3)
@@ -179,7 +179,7 @@ def bench(args: argparse.Namespace) -> dict:
     for name, per_episode in rows.items():
         mean = mean_metrics(per_episode, extra=("bev_miou_in_view",))
         results[name] = {"mean": mean, "episodes": per_episode}
-        if name == "stylegan":
+        if name in decoders:
             results[name]["targets"] = {
                 k: {"target": v, "measured": mean[k], "met": mean[k] is not None and mean[k] >= v}
                 for k, v in TARGETS.items()

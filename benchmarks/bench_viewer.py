@@ -67,7 +67,7 @@ def app_latency(server, steps: int) -> dict:
     out = {}
     for name in server.decoders:
         s = ViewerSession(server.model, server.decoders, server.meta.get("sensors"), cfg.warmup)
-        temporal = not getattr(server.decoders[name], "joint", True)
+        temporal = server.decoders[name].takes_steps
         s.set_decoder(name, DIFFUSION_STEPS if temporal else None)
         if server.drives:
             s.start_recorded(cfg.data, int(server.drives[0]["index"]))

@@ -13,6 +13,19 @@ Optional keywords a decoder may take (callers pass only those its ``decode``/``l
 see ``accepts``): ``steps`` and ``generator`` (sampling decoders), ``reference`` (one real
 camera frame per sequence, (B, NCAM, 3, H, W) in [0, 1], whose appearance to render).
 
+What a decoder needs and offers, declared on the class so callers never compare names:
+
+* ``layouts``: the state layouts (``DecoderSpec.layout``) it accepts;
+* ``takes_steps``: whether ``decode`` samples, with a number of ``steps``;
+* ``context_frames``: the frames before t that frame t is conditioned on (0: each frame alone);
+* ``streams`` and ``stream()``: one frame per ``push(z_t)``, each after the frames before it;
+* ``uses_reference``: whether a reference frame changes what it draws;
+* ``pretraining_options`` and ``pretraining()``: its own pre-training step (the diffusion
+  decoder's VAE), turned into config overrides and weights for a fresh ``wmgen train-decoder``.
+
+Saved as a folder by ``save_pretrained`` and rebuilt by ``Decoder.from_pretrained``
+(``wmgen.decoders.pretrained``).
+
 Value ranges: ``DecodedFrames.rgb`` is in [0, 1] after ``decode`` (raw, unclamped
 inside ``forward``); ``bev_logits`` are unnormalised class scores.
 """
@@ -21,9 +34,11 @@ from __future__ import annotations
 
 import functools
 import inspect
+import os
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Any, ClassVar
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
 
 import torch
 from torch import nn
@@ -65,12 +80,38 @@ class DecodedFrames:
         return self.bev_logits.argmax(dim=2)
 
 
+class DecoderStream(Protocol):
+    """Incremental decoding (``Decoder.stream``): ``push(z_t)`` with z_t (B, L) returns that one
+    frame as DecodedFrames (B, 1, ...), rgb in [0, 1]; ``fork()`` copies the stream to branch."""
+
+    def push(self, z_t: torch.Tensor) -> DecodedFrames: ...
+
+    def fork(self) -> DecoderStream: ...
+
+
+@dataclass
+class Pretraining:
+    """What a decoder's own pre-training step hands a fresh build (``Decoder.pretraining``)."""
+
+    overrides: dict = field(default_factory=dict)  # fields of the decoder's config dataclass
+    # submodule name -> its state dict, loaded (strictly) into that submodule after the build
+    weights: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
+
+    def load_into(self, decoder: Decoder) -> None:
+        for name, state in self.weights.items():
+            decoder.get_submodule(name).load_state_dict(state)
+
+
 class Decoder(nn.Module):
-    """Base class. Subclasses set ``name`` and ``joint`` and implement ``forward`` and ``loss``."""
+    """Base class. Subclasses set ``name`` and ``joint`` and implement ``forward`` and ``loss``;
+    the other class attributes and properties below declare what else they do."""
 
     name: ClassVar[str] = ""
-    joint: ClassVar[bool] = True
+    joint: ClassVar[bool] = True  # trained inside the ELBO with the world model; False: post hoc
     layouts: ClassVar[tuple[str, ...]] = ("vector",)  # the state layouts (DecoderSpec.layout) it accepts
+    streams: ClassVar[bool] = False  # ``stream()`` decodes one frame per push, after the frames before
+    # train-decoder options its own pre-training step reads (``pretraining``), e.g. ("vae",)
+    pretraining_options: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, spec: DecoderSpec, config: Any) -> None:
         super().__init__()
@@ -95,6 +136,37 @@ class Decoder(nn.Module):
         """Inference: frames for a latent sequence, rgb clamped to [0, 1]."""
         out = self.forward(z)
         return DecodedFrames(out.rgb.clamp(0.0, 1.0), out.bev_logits)
+
+    @property
+    def takes_steps(self) -> bool:
+        """Whether ``decode`` takes sampling ``steps`` (a sampling decoder; a UI offers the count)."""
+        return accepts(self.decode, "steps")
+
+    @property
+    def context_frames(self) -> int:
+        """The frames before t that frame t is conditioned on, besides the history inside z_t:
+        a caller decoding one frame at a time without ``stream`` passes the last
+        ``context_frames + 1`` latents. Default 0: each frame decodes alone."""
+        return 0
+
+    def stream(
+        self, steps: int | None = None, generator: torch.Generator | None = None,
+        reference: torch.Tensor | None = None,
+    ) -> DecoderStream:
+        """A ``DecoderStream`` (decoders with ``streams``): ``steps`` and ``generator`` as for
+        ``decode``; ``reference`` (B, NCAM, 3, H, W) in [0, 1], a real frame the first push continues."""
+        raise NotImplementedError(
+            f"the {self.name} decoder does not stream (streams = False); decode the last "
+            f"context_frames + 1 = {self.context_frames + 1} latents with decode()"
+        )
+
+    @classmethod
+    def pretraining(cls, options: dict[str, Any]) -> Pretraining:
+        """For a fresh ``wmgen train-decoder``: turn the given options its pre-training step
+        reads (``pretraining_options``, e.g. {"vae": folder}) into config overrides and weights
+        (``wmgen.decoders.registry.prepare_pretraining`` refuses the options it does not read).
+        Default: no such step, nothing to add."""
+        return Pretraining()
 
     @property
     def uses_reference(self) -> bool:
@@ -124,6 +196,35 @@ class Decoder(nn.Module):
 
     def config_dict(self) -> dict:
         return asdict(self.config)
+
+    # ------------------------------------------------------------------ folders
+
+    def save_pretrained(
+        self, folder: str | os.PathLike, world_model: str | os.PathLike | None = None,
+        provenance: dict | None = None,
+    ) -> Path:
+        """Write config.json + model.safetensors + provenance.json into ``folder``; with
+        ``world_model`` (the world-model folder it was trained on) its fingerprint is recorded, so
+        ``from_pretrained`` can refuse another model. Returns the folder."""
+        from wmgen.decoders.pretrained import save_pretrained_decoder
+
+        fingerprint = None
+        if world_model is not None:
+            from wmgen.model.pretrained import world_model_fingerprint
+
+            fingerprint = world_model_fingerprint(world_model)
+        return save_pretrained_decoder(self, folder, fingerprint, provenance)
+
+    @classmethod
+    def from_pretrained(
+        cls, folder: str | os.PathLike, world_model: str | os.PathLike | None = None,
+    ) -> Decoder:
+        """The decoder saved in ``folder`` (either layout, or a train-decoder run), in eval mode,
+        built by the registry from the name in its config; on a subclass the folder must hold
+        that decoder. With ``world_model`` (a world-model folder): refused unless trained on it."""
+        from wmgen.decoders.pretrained import load_pretrained_decoder
+
+        return load_pretrained_decoder(folder, world_model, expect=cls).eval()
 
 
 def accepts(method: Callable, option: str) -> bool:

@@ -5,20 +5,20 @@ A decoder is one sub-package of ``wmgen.decoders`` exposing ``DECODER_CLASS`` an
 imported only when asked for, so a missing optional dependency (diffusers for
 ``diffusion``) fails with the command that installs it, and only then.
 
-A saved decoder is a folder: ``decoder.json`` (name, spec, config) and
-``decoder.safetensors``. Loading never unpickles.
+A saved decoder is a folder (``wmgen.decoders.pretrained``): ``config.json`` (kind, name,
+spec, config, the world model it was trained on), ``model.safetensors`` and ``provenance.json``;
+``save_decoder``/``load_decoder`` are ``Decoder.save_pretrained``/``from_pretrained`` without
+the world-model binding. Loading never unpickles.
 """
 
 from __future__ import annotations
 
 import importlib
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from wmgen.decoders.base import Decoder, DecoderSpec
-from wmgen.fileio import atomic_write_json
+from wmgen.decoders.base import Decoder, DecoderSpec, Pretraining
 
 
 @dataclass(frozen=True)
@@ -88,31 +88,40 @@ def decoder_from_state(meta: dict, tensors: dict) -> Decoder:
 
 
 def save_decoder(decoder: Decoder, path: str | os.PathLike) -> Path:
-    """Write ``decoder.json`` + ``decoder.safetensors`` into folder ``path`` (atomic per file)."""
-    from safetensors.torch import save_file
+    """Write a decoder folder (config.json + model.safetensors + provenance.json) into ``path``."""
+    from wmgen.decoders.pretrained import save_pretrained_decoder
 
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    meta, tensors = decoder_state(decoder)
-    tmp = path / "decoder.safetensors.tmp"
-    save_file(tensors, str(tmp))
-    os.replace(tmp, path / "decoder.safetensors")
-    atomic_write_json(path / "decoder.json", meta)
-    return path
+    return save_pretrained_decoder(decoder, path)
 
 
 def load_decoder(path: str | os.PathLike) -> Decoder:
-    from safetensors.torch import load_file
+    """The decoder of folder ``path`` (either layout), as built (train mode)."""
+    from wmgen.decoders.pretrained import load_pretrained_decoder
 
-    path = Path(path)
-    meta_path = path / "decoder.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{meta_path}: not a saved decoder folder (decoder.json missing)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{meta_path}: not valid JSON ({e})") from e
-    for key in ("name", "spec", "config"):
-        if key not in meta:
-            raise ValueError(f"{meta_path}: field {key!r} is missing; re-save the decoder with wmgen")
-    return decoder_from_state(meta, load_file(str(path / "decoder.safetensors")))
+    return load_pretrained_decoder(path)
+
+
+def decoders_taking(option: str) -> list[str]:
+    """The installed registered decoders whose pre-training step reads train-decoder ``option``."""
+    names = []
+    for name in sorted(DECODERS):
+        try:
+            cls = decoder_class(name)
+        except ImportError:
+            continue
+        if option in cls.pretraining_options:
+            names.append(name)
+    return names
+
+
+def prepare_pretraining(name: str, options: dict) -> Pretraining:
+    """What decoder ``name``'s own pre-training step hands a fresh build (``Decoder.pretraining``),
+    from the train-decoder ``options`` that were given (None = not given, e.g. {"vae": None}).
+    ValueError for an option the decoder has no step for, naming the decoders that take it."""
+    cls = decoder_class(name)
+    given = {k: v for k, v in options.items() if v is not None}
+    for option in sorted(given):
+        if option not in cls.pretraining_options:
+            takers = ", ".join(decoders_taking(option)) or "none of the installed ones"
+            raise ValueError(f"--{option} is only for --decoder {takers}, not {name!r}")
+    return cls.pretraining(given)

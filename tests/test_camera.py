@@ -146,7 +146,7 @@ def test_heldout_appearances_differ_from_training():
 
 
 def test_small_far_sees_the_car_the_expert_brakes_for():
-    # benchmarks/expert_lookahead.py: on the highway the car the expert brakes for is a median
+    # research/expert_lookahead.py: on the highway the car the expert brakes for is a median
     # 57 m ahead. "small" draws it ~1 px wide and its BEV ends 24 m ahead; "small-far" must show it.
     car = [(57.0, 0.0, 0.0, 5.0, 2.0)]
     for name, far_sighted in (("small", False), ("small-far", True)):

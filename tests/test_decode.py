@@ -378,13 +378,13 @@ def test_shipped_posthoc_decoders_belong_to_the_shipped_world_model(name):
     if name == "diffusion":
         pytest.importorskip("diffusers", reason="the diffusion decoder needs diffusers (pip install 'wmgen[diffusion]')")
     root = Path(__file__).resolve().parents[1] / "checkpoints"
-    if not (root / f"small-wm-{name}" / "decoder.json").is_file():
+    if not (root / f"small-wm-{name}" / "config.json").is_file():
         pytest.skip(f"checkpoints/small-wm-{name} is not in this checkout")
-    from wmgen.training.checkpoint import load_model
-    from wmgen.training.decoder_train import load_trained_decoder
+    from wmgen.decoders import Decoder
+    from wmgen.model.world_model import WorldModel
 
-    model, _ = load_model(root / "small-wm")
-    decoder = load_trained_decoder(root / f"small-wm-{name}", root / "small-wm")
+    model = WorldModel.from_pretrained(root / "small-wm")
+    decoder = Decoder.from_pretrained(root / f"small-wm-{name}", world_model=root / "small-wm")
     assert decoder.name == name and decoder.spec.latent_dim == model.cfg.latent_dim
     if name == "stylegan":
         out = decoder.decode(torch.randn(1, 2, model.cfg.latent_dim, generator=torch.Generator().manual_seed(0)))

@@ -245,3 +245,25 @@ def test_trainers_start_a_data_prior_decoder_at_the_mean_frame(tiny_checkpoint, 
     assert joint.decoder.config.data_prior
     mse, constant = _mean_frame_errors(joint, joint.decoder, tiny_dataset)
     assert mse < 1.5 * constant, (mse, constant)
+
+
+def test_declared_capabilities_of_the_built_in_decoders():
+    """What each decoder needs and offers is declared on it (callers never compare names)."""
+    from wmgen.decoders.registry import prepare_pretraining
+
+    stylegan = build_decoder("stylegan", SPEC, SMALL["stylegan"])
+    assert (stylegan.joint, stylegan.streams, stylegan.context_frames, stylegan.uses_reference) == (True, False, 0, False)
+    assert stylegan.layouts == ("vector", "bev") and stylegan.pretraining_options == () and not stylegan.takes_steps
+    assert build_decoder("stylegan", SPEC, {**SMALL["stylegan"], "appearance_dim": 4}).uses_reference
+    with pytest.raises(NotImplementedError, match="does not stream"):
+        stylegan.stream()
+    assert prepare_pretraining("stylegan", {"vae": None}).overrides == {}
+    pytest.importorskip("diffusers", reason="the diffusion decoder needs diffusers (pip install 'wmgen[diffusion]')")
+    with pytest.raises(ValueError, match="--vae is only for --decoder diffusion, not 'stylegan'"):
+        prepare_pretraining("stylegan", {"vae": "runs/vae"})
+    diffusion = build_decoder("diffusion", SPEC, {"clip_frames": 4, "context_frames": 3})
+    assert (diffusion.joint, diffusion.streams, diffusion.context_frames, diffusion.uses_reference) == (False, True, 3, True)
+    assert diffusion.layouts == ("vector", "bev") and diffusion.pretraining_options == ("vae",) and diffusion.takes_steps
+    assert diffusion.stream(steps=1).push(torch.randn(1, SPEC.latent_dim)).rgb.shape[:2] == (1, 1)
+    with pytest.raises(ValueError, match="--decoder diffusion needs --vae VAE"):
+        prepare_pretraining("diffusion", {"vae": None})

@@ -208,7 +208,7 @@ def test_configs_written_before_the_grid_fields_load():
 
     from wmgen.decoders.diffusion import DiffusionConfig
 
-    meta = json.loads((Path(__file__).parents[1] / "checkpoints/small-wm-diffusion/decoder.json").read_text())
+    meta = json.loads((Path(__file__).parents[1] / "checkpoints/small-wm-diffusion/config.json").read_text())
     assert "grid_channels" not in meta["config"] and "layout" not in meta["spec"]
     assert DiffusionConfig(**meta["config"]).grid_channels == DiffusionConfig().grid_channels
     with pytest.raises(ValueError, match="diffusion.cond_channels"):
@@ -330,8 +330,8 @@ def test_train_decoder_end_to_end_and_exact_resume(
     assert (
         _train_decoder(tiny_checkpoint, tiny_dataset, tiny_vae, tmp_path / "a", 4, "--resume") == 0
     )
-    wa = load_file(str(tmp_path / "a" / "step_000004" / "decoder.safetensors"))
-    wb = load_file(str(tmp_path / "b" / "step_000004" / "decoder.safetensors"))
+    wa = load_file(str(tmp_path / "a" / "step_000004" / "model.safetensors"))
+    wb = load_file(str(tmp_path / "b" / "step_000004" / "model.safetensors"))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)  # resume is exact
     lines = [json.loads(ln) for ln in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     assert lines[-1]["step"] == 4 and all(math.isfinite(ln["rgb"]) for ln in lines)
@@ -429,3 +429,37 @@ def test_train_decoder_trains_a_stylegan_decoder_post_hoc(tiny_checkpoint, tiny_
     )
     decoder = load_trained_decoder(out, tiny_checkpoint)
     assert decoder.name == "stylegan" and decoder.config.style_dim == 16
+
+
+def test_the_viewer_streams_a_temporal_decoder(tiny_checkpoint, tiny_dataset, monkeypatch):
+    """The viewer renders a streaming decoder through ``stream()``: frame by frame the same as one
+    stream pushed along the timeline, one push per new step, a bounded number after a change."""
+    import numpy as np
+    from wmgen.viewer.app import ViewerSession
+
+    from wmgen.decoders.diffusion import DiffusionStream
+    from wmgen.model.pretrained import load_world_model
+    from wmgen.studio.decoding import reference_frame
+
+    model, meta = load_world_model(tiny_checkpoint)
+    torch.manual_seed(0)
+    dec = build_decoder("diffusion", model.decoder_spec(), {"clip_frames": 4, "context_frames": 2}).eval()
+    s = ViewerSession(model, {"diffusion": dec}, meta["sensors"], warmup=3)
+    s.start_recorded(tiny_dataset, 0)
+    s.set_decoder("diffusion", steps=1)
+    pushes = []
+    push = DiffusionStream.push
+    monkeypatch.setattr(DiffusionStream, "push", lambda self, z: pushes.append(1) or push(self, z))
+    frames = [s.decoded()[0]]  # the warm-up's last step: the stream runs through the warm-up
+    for _ in range(3):
+        s.step()
+        frames.append(s.decoded()[0])
+    assert len(pushes) == len(s.state.steps) == 6
+    stream = dec.stream(steps=1, reference=reference_frame(s.state.episode.rgb[0])[None])
+    want = [(stream.push(r.latent).rgb[0, -1].permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
+            for r in s.state.steps]
+    assert all(np.array_equal(a, b) for a, b in zip(frames, want[2:], strict=True))
+    pushes.clear()
+    s.set_decoder("diffusion", steps=2)  # late in the timeline: a fresh stream context_frames + 1 steps back
+    s.decoded()
+    assert len(pushes) == dec.context_frames + 2

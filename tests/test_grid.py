@@ -320,3 +320,40 @@ def test_the_small_bev_preset_is_the_shipped_grid_models_config():
         pytest.skip(f"{path} is not in this checkout")
     saved = json.loads(path.read_text())
     assert model_preset("small-bev", SensorConfig.from_dict(saved["sensors"])) == WorldModelConfig.from_dict(saved["model"])
+
+
+def test_the_route_raster_moves_with_the_ego():
+    from wmgen.model.grid import raster_grid
+
+    bev = BEVConfig(size=32, resolution=1.0, ego_row=0.75)
+    geo = GridGeometry(raster_grid(bev.size, bev.resolution, bev.ego_row))
+    assert (geo.cfg.rows, geo.cfg.cols) == (32, 32)
+    route = torch.zeros(1, 1, 32, 32)
+    col = int(bev.ego_to_pixel(np.array([[0.0, 0.0]]))[0, 0])  # the column straight ahead of the ego
+    route[0, 0, :, col] = 1.0
+    # the ego moves 2 m to the left: the route (which stays in the world) is now 2 m to its right
+    out = geo.warp(route, torch.tensor([[0.0, 2.0, 0.0]]))[0, 0]
+    assert out[:, col + 2].mean() > 0.95 and out[:, col].max() < 1e-6
+
+
+def test_a_route_reading_grid_policy_carries_the_route_through_imagination():
+    from dataclasses import replace
+
+    cfg = model_preset("tiny-bev", SENSOR_PRESETS["tiny"])
+    torch.manual_seed(0)
+    model = WorldModel(replace(cfg, grid=replace(cfg.grid, policy_route=True))).eval()
+    batch = _batch(model)
+    batch["route"][..., 14:18] = 1.0  # a straight route ahead
+    with torch.no_grad():
+        r = model.observe(model.encode(batch), batch["applied_action"], sample=False)
+        assert torch.equal(r.final.route, batch["route"][:, -1]) and r.routes.shape == batch["route"].shape
+        left = torch.tensor([[0.3, 0.0]]).expand(2, 3, 2)
+        im = model.imagine(r.final, 3, actions=left)
+        assert im.routes.shape == (2, 3, 1, model.cfg.bev_size, model.cfg.bev_size)
+        assert not torch.allclose(im.routes[:, -1], r.final.route)  # the route turned as the ego steered
+        s, h, v = r.states[:, -1], r.histories[:, -1], r.final.speed
+        moved = torch.roll(r.final.route, 6, dims=-1)
+        assert not torch.allclose(model.policy_action(s, h, v, r.final.route), model.policy_action(s, h, v, moved))
+        no_route = replace(r.final, route=None)
+        with pytest.raises(ValueError, match="route raster"):
+            model.imagine(no_route, 2)

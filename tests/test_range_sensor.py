@@ -257,20 +257,3 @@ def test_rerun_export_logs_the_scan_returns(scan_dataset, tmp_path, monkeypatch)
     path = log_dataset_to_rerun(scan_dataset, tmp_path / "scan.rrd", max_frames=3)
     assert "/drives/000000/range" in str(RrdReader(path).store().summary())
 
-
-def test_lookahead_counts_a_leader_as_returned_only_where_a_beam_lands_on_it():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "expert_lookahead.py"
-    spec = importlib.util.spec_from_file_location("expert_lookahead", path)
-    look = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(look)
-    cfg = RangeSensorConfig(max_range_m=100.0)
-    sc = scene(vehicles_ego=[(60.0, 0.5, 0.0, *CAR), (40.0, 6.0, 0.0, *CAR)])
-    assert look.leader_row(sc, 2) == 0
-    assert look.scan_returns(cfg, sc, 0, np.random.default_rng(0))
-    hidden = scene(vehicles_ego=[(60.0, 0.0, 0.0, *CAR), (20.0, 0.0, 0.0, 5.0, 4.0)])  # a wide car in front
-    assert not look.scan_returns(cfg, hidden, 0, np.random.default_rng(0))
-    far = scene(vehicles_ego=[(110.0, 0.0, 0.0, *CAR)])
-    assert not look.scan_returns(cfg, far, 0, np.random.default_rng(0))

@@ -6,7 +6,7 @@ mapped to [-1, 1]. Loss = L1(reconstruction) + kl_weight * KL(q(latent|x) || N(0
 both per-element means; the KL is small (as in Stable Diffusion's VAE): it only keeps the
 latent scale bounded, the diffusion model sees the posterior means.
 
-Each checkpoint (``RUN/step_XXXXXX/``, layout in ``wmgen.training.posthoc_run``) is also a
+Each checkpoint (``RUN/step_XXXXXX/``, layout in ``wmgen.training.skeleton``) is also a
 plain diffusers folder (config.json + diffusion_pytorch_model.safetensors), whose
 ``scaling_factor`` is set to 1 / std of the latents of a fixed set of dataset frames, so the
 diffusion model's latents have std ~ 1. ``--vae RUN`` (or any step folder) loads it.
@@ -15,11 +15,11 @@ diffusion model's latents have std ~ 1. ``--vae RUN`` (or any step folder) loads
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
-from wmgen.training import posthoc_run as pr
+from wmgen.training.skeleton import Checkpoint, Step, TrainingRun, TrainingStep, one_cycle
 
 from wmgen.fileio import atomic_write_json
 
@@ -72,101 +72,58 @@ def calibrate(vae, frames: torch.Tensor) -> dict:
     return {"scaling_factor": scale, "psnr": 10 * math.log10(1.0 / max(mse, 1e-12))}
 
 
+class VAEStep(TrainingStep):
+    """train-vae's step: L1 reconstruction + kl_weight * KL on the camera frames of a batch;
+    each checkpoint first calibrates the latent scale on a fixed set of frames (``calibrate``)."""
+
+    def __init__(self, cfg: TrainVAEConfig, dataset, resume_from: Path | None) -> None:
+        import numpy as np
+        from wmgen.decoders.diffusion.config import default_vae_config
+        from wmgen.decoders.diffusion.vae import build_vae
+        from wmgen.training.checkpoint import provenance
+
+        self.vae = build_vae(cfg.vae or default_vae_config()).train()
+        self.params = list(self.vae.parameters())
+        self.optimizer = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=0.0)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, one_cycle(cfg.steps, 0.05))
+        if resume_from is not None:
+            from safetensors.torch import load_file
+            from wmgen.decoders.diffusion.vae import VAE_WEIGHTS
+
+            self.vae.load_state_dict(load_file(str(resume_from / VAE_WEIGHTS)))
+        # a fixed, evenly spread set of frames calibrates the latent scale and measures PSNR
+        probe_idx = np.linspace(0, len(dataset) - 1, num=min(64, len(dataset))).astype(int).tolist()
+        self.probe = _frames(dataset, probe_idx)
+        self.kl_weight, self.provenance = cfg.kl_weight, provenance(cfg.data)
+
+    def loss(self, step: Step):
+        x = step.batch["rgb"][:, 0].flatten(0, 1) * 2 - 1  # (B, 1, NCAM, 3, H, W) -> (B·NCAM, 3, H, W) in [-1, 1]
+        post = self.vae.encode(x).latent_dist
+        rec = self.vae.decode(post.sample(generator=step.generator)).sample
+        l1 = (rec - x).abs().mean()
+        kl = post.kl().mean() / post.mean[0].numel()  # per latent element
+        return l1 + self.kl_weight * kl, {"l1": l1, "kl": kl}
+
+    def checkpoint(self, step: Step) -> Checkpoint:
+        cal = calibrate(self.vae, self.probe)
+
+        def write(folder: Path) -> None:
+            self.vae.save_pretrained(str(folder), safe_serialization=True)
+            atomic_write_json(folder / "provenance.json", self.provenance)
+
+        return Checkpoint(write, state=cal, metrics=cal)
+
+
 def train_vae(cfg: TrainVAEConfig) -> dict:
     """Train (or resume) a VAE run; returns a summary."""
-    import numpy as np
-    from safetensors.torch import load_file
-    from wmgen.decoders.diffusion.config import default_vae_config
-    from wmgen.decoders.diffusion.vae import VAE_WEIGHTS, build_vae
-    from wmgen.training.checkpoint import load_training_state, provenance
-    from wmgen.training.loop import one_cycle
+    from wmgen.decoders.diffusion.vae import VAE_WEIGHTS
 
     from wmgen.data.dataset import EpisodeWindowDataset
 
-    run = pr.check_run(cfg.out, cfg.resume)
+    run = TrainingRun(cfg, desc="train-vae", required=(VAE_WEIGHTS,))  # before the data are read
     dataset = EpisodeWindowDataset(cfg.data, window=1, stride=1, verify=True)  # one item = one frame
     if len(dataset) == 0:
         raise ValueError(
             f"{cfg.data}: no frames to train on (every drive crashed or the dataset is empty)"
         )
-    ckpt = pr.prepare_run(run, cfg, cfg.resume,
-                          required=(VAE_WEIGHTS, "training_state.safetensors", "training_state.json"))
-    torch.manual_seed(cfg.seed)
-    vae = build_vae(cfg.vae or default_vae_config()).train()
-    optimizer = torch.optim.AdamW(vae.parameters(), lr=cfg.lr, weight_decay=0.0)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, one_cycle(cfg.steps, 0.05))
-    start = 0
-    if ckpt is not None:
-        vae.load_state_dict(load_file(str(ckpt / VAE_WEIGHTS)))
-        start = int(load_training_state(ckpt, optimizer, scheduler)["step"])
-    pr.truncate_metrics(run, start)
-    # a fixed, evenly spread set of frames calibrates the latent scale and measures PSNR
-    probe_idx = np.linspace(0, len(dataset) - 1, num=min(64, len(dataset))).astype(int).tolist()
-    probe = _frames(dataset, probe_idx)
-    prov = provenance(cfg.data)
-    bar = None
-    if cfg.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=cfg.steps, initial=start, desc="train-vae", unit="step", dynamic_ncols=True
-        )
-    gen = torch.Generator()
-    t0, cpu0 = time.perf_counter(), time.process_time()
-    values: dict[str, float] = {}
-    last = ckpt
-    for step in range(start, cfg.steps):
-        x = _frames(dataset, pr.step_indices(cfg.seed, step, len(dataset), cfg.batch_size)) * 2 - 1
-        gen.manual_seed(pr.step_seed(cfg.seed, step))
-        post = vae.encode(x).latent_dist
-        rec = vae.decode(post.sample(generator=gen)).sample
-        l1 = (rec - x).abs().mean()
-        kl = post.kl().mean() / post.mean[0].numel()  # per latent element
-        total = l1 + cfg.kl_weight * kl
-        values = {
-            "total": float(total.detach()),
-            "l1": float(l1.detach()),
-            "kl": float(kl.detach()),
-        }
-        if not all(math.isfinite(v) for v in values.values()):
-            raise pr.RunError(
-                f"train-vae: non-finite loss at step {step + 1} ({values}); last checkpoint: {last}"
-            )
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0))
-        optimizer.step()
-        scheduler.step()
-        done = step + 1
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix({k: f"{v:.3g}" for k, v in values.items()})
-        record = None
-        if done % cfg.log_every == 0 or done == cfg.steps:
-            record = {
-                "step": done,
-                "lr": scheduler.get_last_lr()[0],
-                "grad_norm": grad_norm,
-                "elapsed_s": time.perf_counter() - t0,
-                **values,
-            }
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            cal = calibrate(vae, probe)
-            record = {**(record or {"step": done, **values}), **cal}
-            last = pr.save_step(
-                run,
-                done,
-                optimizer,
-                scheduler,
-                {"seed": cfg.seed, **cal},
-                lambda tmp: (
-                    vae.save_pretrained(str(tmp), safe_serialization=True),
-                    atomic_write_json(tmp / "provenance.json", prov),
-                ),
-                keep=cfg.keep_checkpoints,
-            )
-        if record is not None:
-            pr.append_metrics(run, record)
-    if bar is not None:
-        bar.close()
-    return pr.write_summary(run, cfg.steps, start, t0, cpu0, values, last)
+    return run.train(dataset, lambda resume_from: VAEStep(cfg, dataset, resume_from))

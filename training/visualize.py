@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from wmgen.data.batch import ModelBatch, applied_actions
+
 
 class ReconstructionLogger:
     def __init__(self, rrd_path: str) -> None:
@@ -23,14 +25,14 @@ class ReconstructionLogger:
         self.rec.save(str(rrd_path))
 
     @torch.no_grad()
-    def log(self, model, batch: dict, step: int) -> None:
+    def log(self, model, batch: ModelBatch, step: int) -> None:
         from wmgen.data.rerun_log import colourise_bev
 
         rr, rec = self.rr, self.rec
         was_training = model.training
         model.eval()
         one = {k: v[:1] if torch.is_tensor(v) else v for k, v in batch.items()}
-        rollout = model.observe(model.encode(one), one.get("applied_action", one["action"]), sample=False)
+        rollout = model.observe(model.encode(one), applied_actions(one), sample=False)  # what the drive executed
         out = model.decode(rollout)
         model.train(was_training)
         real = (one["rgb"][0, :, 0].permute(0, 2, 3, 1).cpu().numpy() * 255).astype(np.uint8)  # (T, H, W, 3)

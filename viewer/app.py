@@ -96,6 +96,7 @@ class StepRecord:
     speed: float  # m/s
     applied: np.ndarray | None = None  # a_t that led to step t+1 (None at the timeline's end)
     source: str = "posterior"  # what produced this step: posterior | policy | manual | push
+    route: torch.Tensor | None = None  # route raster (1, 1, Hb, Wb) the grid policy read (policy_route)
     uid: int = field(default_factory=lambda: next(_UIDS))
 
     @property
@@ -195,6 +196,7 @@ class ViewerSession:
                 prior_std=float(roll.prior.std[0, t].mean()), kl=float(kl[t]),
                 pose=ep.ego_pose[t].astype(np.float64), speed=float(ep.speed[t]),
                 applied=ep.applied_action[t].copy() if t < w - 1 else None,
+                route=None if roll.routes is None else roll.routes[:, t],
             )
             for t in range(w)
         ]
@@ -257,6 +259,7 @@ class ViewerSession:
         m = self.model
         h = m.history_step(cur.history, cur.state, at)  # H_t
         v = torch.tensor([[cur.speed]], dtype=torch.float32)
+        route = m.route_step(cur.route, at, v)  # the route moves with the ego like the history
         prior, h, _ = m.prior_step(h, at, v)  # p(s_{t+1} | H_t, a_t); the grid: H_t moved by the bicycle
         s = prior.mean
         t = cur.t + 1
@@ -268,8 +271,8 @@ class ViewerSession:
         pose, speed = fr.bicycle_step(cur.pose, cur.speed, a)
         rec = StepRecord(
             t=t, kind="imagined", state=s, history=h,
-            policy_action=m.policy_action(s, h, torch.tensor([[speed]], dtype=torch.float32))[0].numpy().copy(),
-            prior_std=float(prior.std.mean()), kl=kl, pose=pose, speed=speed, source=command.kind,
+            policy_action=m.policy_action(s, h, torch.tensor([[speed]], dtype=torch.float32), route)[0].numpy().copy(),
+            prior_std=float(prior.std.mean()), kl=kl, pose=pose, speed=speed, source=command.kind, route=route,
         )  # fmt: skip
         st.steps.append(rec)
         st.cursor = len(st.steps) - 1
@@ -341,30 +344,53 @@ class ViewerSession:
 
     @torch.no_grad()
     def decoded(self, i: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Decoded camera RGB (NCAM, H, W, 3) uint8 and BEV ids (Hb, Wb) uint8 of step ``i``."""
+        """Decoded camera RGB (NCAM, H, W, 3) uint8 and BEV ids (Hb, Wb) uint8 of step ``i``.
+
+        A decoder that streams (``Decoder.streams``) renders the timeline step after step, each
+        frame after the frames it drew before: its stream after each step is cached beside the
+        frame, so the next step costs one push. A step whose stream before it is not cached within
+        ``context_frames + 1`` steps (another decoder or step count chosen late in the timeline,
+        a scrub back past evicted entries) starts a fresh stream that many steps earlier, so a
+        frame costs at most ``context_frames + 2`` pushes; a frame once drawn is kept. Any other
+        decoder decodes the last ``context_frames + 1`` latents as a clip."""
+        from wmgen.studio.decoding import reference_frame
+
         st = self._need_episode()
         i = st.cursor if i is None else i
-        rec = st.steps[i]
         decoder = self.decoders[st.decoder]
-        steps = st.diffusion_steps if not getattr(decoder, "joint", True) else None
-        key = (st.decoder, steps, rec.uid)
-        if key not in st.cache:
-            # a temporal (video) decoder sees the last few latents as a clip; others just z_t
-            context = 1 if getattr(decoder, "joint", True) else 4
-            z = torch.stack([r.latent[0] for r in st.steps[max(0, i - context + 1) : i + 1]])[
-                None
-            ]  # (1, k, L)
-            out = _decode(decoder, z, steps, st.episode.rgb[0])
-            rgb = (
-                (out.rgb[0, -1].permute(0, 2, 3, 1).clamp(0, 1) * 255)
-                .round()
-                .to(torch.uint8)
-                .numpy()
-            )
-            st.cache[key] = (rgb, out.bev[0, -1].to(torch.uint8).numpy())
+        steps = st.diffusion_steps if decoder.takes_steps else None
+
+        def frame_key(j: int) -> tuple:  # a record's uid fixes every step before it, branches included
+            return (st.decoder, steps, st.steps[j].uid)
+
+        def keep(k: tuple, value) -> None:  # at most 4 * MAX_STEPS entries, the oldest dropped first
+            st.cache[k] = value
             if len(st.cache) > 4 * MAX_STEPS:
                 st.cache.pop(next(iter(st.cache)))
-        return st.cache[key]
+
+        if frame_key(i) in st.cache:
+            return st.cache[frame_key(i)]
+        if decoder.streams:
+            # the stream after step j is cached under (*frame_key(j), "stream"): go on from the latest
+            # one before i, at most context_frames + 1 steps back
+            first, warm = i, decoder.context_frames + 1
+            while first > max(0, i - warm) and (*frame_key(first - 1), "stream") not in st.cache:
+                first -= 1
+            stream = st.cache.get((*frame_key(first - 1), "stream")) if first else None
+            if stream is None:  # a fresh one continues from the episode's first real frame, if it takes one
+                ref = reference_frame(st.episode.rgb[0])[None] if decoder.uses_reference else None
+                stream = decoder.stream(steps=steps, reference=ref)  # ref (1, NCAM, 3, H, W)
+            for j in range(first, i + 1):
+                stream = stream.fork()  # the cached state stays as it was
+                frame = _last_frame(stream.push(st.steps[j].latent))  # z_t (1, L)
+                if frame_key(j) not in st.cache:  # a frame once drawn is kept
+                    keep(frame_key(j), frame)
+                keep((*frame_key(j), "stream"), stream)
+        else:
+            k = decoder.context_frames + 1
+            z = torch.stack([r.latent[0] for r in st.steps[max(0, i - k + 1) : i + 1]])[None]  # (1, k, L)
+            keep(frame_key(i), _last_frame(_decode(decoder, z, steps, st.episode.rgb[0])))
+        return st.cache[frame_key(i)]
 
     def real(self, i: int | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The recorded camera (NCAM, H, W, 3) and BEV ids at step ``i``'s time (Nones past
@@ -481,8 +507,14 @@ def _copy_record(rec: StepRecord) -> StepRecord:
 
 
 def _decode(decoder, z: torch.Tensor, steps: int | None, reference: np.ndarray):
-    """Decode z (1, k, L) with the studio's decoding helper (steps only for diffusion;
+    """Decode z (1, k, L) with the studio's decoding helper (steps only for decoders that sample;
     ``reference``, the episode's first real camera frame, for decoders with an appearance code)."""
     from wmgen.studio.decoding import decode_latents, reference_frame
 
     return decode_latents(decoder, z, steps=steps, reference=reference_frame(reference))
+
+
+def _last_frame(out) -> tuple[np.ndarray, np.ndarray]:
+    """The last frame of DecodedFrames (1, k, ...): RGB (NCAM, H, W, 3) uint8 and BEV ids (Hb, Wb) uint8."""
+    rgb = (out.rgb[0, -1].permute(0, 2, 3, 1).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+    return rgb, out.bev[0, -1].to(torch.uint8).numpy()

@@ -121,13 +121,12 @@ class ViewerServer:
     """The model, its decoders, the dataset, and one ``ClientApp`` per connected tab."""
 
     def __init__(self, cfg: ViewConfig) -> None:
-        from wmgen.training.checkpoint import load_model
-
+        from wmgen.model.pretrained import load_world_model
         from wmgen.studio.decoding import resolve_decoder
         from wmgen.studio.episodes import recorded_drives
 
         self.cfg = cfg
-        self.model, self.meta = load_model(cfg.checkpoint)
+        self.model, self.meta = load_world_model(cfg.checkpoint)
         if self.model.cfg.mode == "bc":
             raise WmgenError(
                 f"{cfg.checkpoint}: a behaviour-cloning checkpoint (mode bc) has no prior, so it "
@@ -341,7 +340,7 @@ class ClientApp:
             self.gui_decoder = gui.add_dropdown(
                 "decoder", tuple(o.decoders), initial_value=o.default_decoder
             )
-            temporal = any(not getattr(d, "joint", True) for d in o.decoders.values())
+            temporal = any(d.takes_steps for d in o.decoders.values())
             self.gui_dsteps = gui.add_slider("diffusion steps", 1, 50, 1, 4, visible=temporal)
         with gui.add_folder("Episode", expand_by_default=False):
             options = ("recorded", "fresh") if o.drives else ("fresh",)
@@ -510,7 +509,7 @@ class ClientApp:
             self.gui_decoder.value = arg
         elif kind == "decoder":
             name = self.gui_decoder.value
-            temporal = not getattr(self.owner.decoders[name], "joint", True)
+            temporal = self.owner.decoders[name].takes_steps
             steps = min(max(int(self.gui_dsteps.value), 1), 50)  # the slider's range: a raw
             s.set_decoder(name, steps if temporal else None)  # client may send any number
         elif kind == "export":  # arg: one of EXPORT_SUFFIXES, checked in _wire

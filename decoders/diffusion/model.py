@@ -47,7 +47,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import nn
-from wmgen.decoders.base import DecodedFrames, Decoder, DecoderSpec
+from wmgen.decoders.base import DecodedFrames, Decoder, DecoderSpec, Pretraining
 from wmgen.decoders.diffusion import edm
 from wmgen.decoders.diffusion.config import DiffusionConfig
 from wmgen.decoders.diffusion.vae import build_vae, decode_latents, encode_frames
@@ -93,15 +93,18 @@ class DiffusionDecoder(Decoder):
     (pass a ``torch.Generator`` for other samples). ``steps`` = network evaluations per
     clip (1-4 for interactive use; 8+ for renders).
 
-    Interactive viewer: ``stream = decoder.stream(steps=2)``; each ``stream.push(z_t)`` with
-    z_t (B, L) returns that one frame as DecodedFrames (B, 1, ...), conditioned on the
-    stream's last ``context_frames`` frames (cost: one clip of <= context_frames + 1 frames
-    per step, independent of the episode length). ``stream.fork()`` copies it for branching.
+    Interactive viewer (``streams = True``): ``stream = decoder.stream(steps=2)``; each
+    ``stream.push(z_t)`` with z_t (B, L) returns that one frame as DecodedFrames (B, 1, ...),
+    conditioned on the stream's last ``context_frames`` frames (cost: one clip of <=
+    context_frames + 1 frames per step, independent of the episode length). ``stream.fork()``
+    copies it for branching.
     """
 
     name = "diffusion"
     joint = False
     layouts = ("vector", "bev")
+    streams = True  # ``stream()``: one frame per push, after the context_frames before it
+    pretraining_options = ("vae",)  # its RGB autoencoder: `wmgen train-vae` or a diffusers folder
 
     def __init__(self, spec: DecoderSpec, config: DiffusionConfig) -> None:
         super().__init__(spec, config)
@@ -176,6 +179,24 @@ class DiffusionDecoder(Decoder):
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Everything but the frozen VAE."""
         return [p for n, p in self.named_parameters() if not n.startswith("vae.")]
+
+    @property
+    def context_frames(self) -> int:
+        return self.config.context_frames  # the generated frames each new clip continues from
+
+    @classmethod
+    def pretraining(cls, options: dict[str, Any]) -> Pretraining:
+        """``--vae`` (required): its AutoencoderKL, whose constructor arguments become the config's
+        ``vae`` and whose weights go into the ``vae`` submodule."""
+        from wmgen.decoders.diffusion.vae import load_vae, vae_config
+
+        if options.get("vae") is None:
+            raise ValueError(
+                "train-decoder --decoder diffusion needs --vae VAE: a run of `wmgen train-vae --data DIR "
+                "--out VAE` or a local diffusers AutoencoderKL folder"
+            )
+        vae = load_vae(options["vae"])
+        return Pretraining(overrides={"vae": vae_config(vae)}, weights={"vae": vae.state_dict()})
 
     # ------------------------------------------------------------------ conditioning
 

@@ -66,11 +66,15 @@ class CollectConfig:
     """Arguments of one collection; all but out/workers/resume/shard_range define the dataset."""
 
     out: str
-    preset: str = "tiny"  # key of wmgen.sim.config.SENSOR_PRESETS
-    scenarios: tuple[str, ...] | None = None  # None = wmgen.sim.scenarios.training_scenarios()
+    # key of wmgen.sim.config.SENSOR_PRESETS; `wmgen collect` defaults to "small" (the sensors of the
+    # shipped checkpoints), the library keeps "tiny" (32 px, the datasets the tests collect)
+    preset: str = "tiny"
+    # the shipped checkpoints' training scenarios: intersection stays out, the held-out scenario
+    # of docs/results.md; None = every scenario of wmgen.sim.scenarios.training_scenarios()
+    scenarios: tuple[str, ...] | None = ("highway", "merge", "roundabout", "racetrack")
     episodes: int = 8  # drives in the plan
     steps: int = 200  # frames per drive (10 Hz); a drive ends early on a crash / off-road
-    workers: int = 1  # processes; 0 = write in this process (debugging, tests)
+    workers: int = 2  # processes; 0 = write in this process (debugging, tests)
     seed: int = 0
     drives_per_shard: int = 4
     appearances: tuple[str, ...] | None = None  # None = wmgen.sim.appearance.TRAIN_APPEARANCES

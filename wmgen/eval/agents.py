@@ -40,11 +40,11 @@ class ModelAgent:
     def __init__(self, checkpoint: str) -> None:
         import torch
 
+        from wmgen.model.pretrained import load_world_model
         from wmgen.sim.config import SensorConfig
-        from wmgen.training.checkpoint import load_model
 
         self.torch = torch
-        self.model, self.meta = load_model(checkpoint)
+        self.model, self.meta = load_world_model(checkpoint)
         if not self.meta.get("sensors"):
             raise ValueError(f"{checkpoint}: the checkpoint records no sensor config; retrain it with this wmgen")
         self.sensors = SensorConfig.from_dict(self.meta["sensors"])

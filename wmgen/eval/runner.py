@@ -319,9 +319,9 @@ def run_eval(cfg: EvalConfig) -> dict:
     agent_info: dict = {"kind": "expert"}
     cameras = [c.name for c in SENSOR_PRESETS["small"].cameras]  # what the expert's recordings show
     if cfg.checkpoint is not None:
-        from wmgen.training.checkpoint import load_model
+        from wmgen.model.pretrained import load_world_model
 
-        _, meta = load_model(cfg.checkpoint)  # fails early, with a named error, on a bad checkpoint
+        _, meta = load_world_model(cfg.checkpoint)  # fails early, with a named error, on a bad checkpoint
         agent_info = {"kind": meta["config"]["mode"], "checkpoint": meta["path"], "provenance": meta["provenance"]}
         cameras = [c["name"] for c in (meta.get("sensors") or {}).get("cameras", [])] or cameras
     plan = plan_drives(cfg)

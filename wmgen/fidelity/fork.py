@@ -141,7 +141,8 @@ class ImaginationScorer:
                     return script(i + 1, proposed)
 
             speed = None if rollout.speeds is None else rollout.speeds[:, -1]
-            state = LatentState(model.history_step(h_prev, s0, p0), s0, p0, speed)
+            route = None if rollout.routes is None else rollout.routes[:, -1]
+            state = LatentState(model.history_step(h_prev, s0, p0), s0, p0, speed, route=route)
             r = model.imagine(state, k, actions=later)
             z0 = torch.cat([s0, h_prev], -1)[:, None]  # the last real frame's posterior latent
             latents = torch.cat([z0, r.latents], 1)  # (1, K+1, L)

@@ -128,9 +128,9 @@ def _load(cfg: FidelityConfig):
     from wmgen.sim.config import SensorConfig
     from wmgen.studio.decoding import resolve_decoder
     from wmgen.studio.imagine import require_prior
-    from wmgen.training.checkpoint import load_model
+    from wmgen.model.pretrained import load_world_model
 
-    model, meta = load_model(cfg.checkpoint)
+    model, meta = load_world_model(cfg.checkpoint)
     require_prior(model, f"{cfg.checkpoint}")
     if not meta.get("sensors"):
         raise WmgenError(f"{cfg.checkpoint}: the checkpoint records no sensor config; retrain it with this wmgen")

@@ -49,6 +49,9 @@ class GridConfig:
     feature_channels: int = 32  # image features lifted into each cell
     heights: tuple[float, ...] = (0.5, 1.0, 1.5)  # m above the ground where each cell samples the cameras
     policy_channels: int = 16  # width of the policy's strided convolutions
+    # the policy also reads the route raster (full BEV resolution): lane-keeping needs the ego's
+    # offset from the route to well under a cell; imagination moves the raster with the ego
+    policy_route: bool = False
 
     def __post_init__(self) -> None:
         if self.cell_m <= 0:
@@ -75,6 +78,14 @@ class GridConfig:
     @property
     def cells(self) -> int:
         return self.rows * self.cols
+
+
+def raster_grid(size: int, resolution: float, ego_row: float) -> GridConfig:
+    """The BEV raster's geometry (``BEVConfig``: size px, m/px, the ego's row as a fraction) as a
+    grid of one cell per pixel, so that ``GridGeometry.warp`` moves a raster with the ego."""
+    ahead = ego_row * size * resolution
+    return GridConfig(cell_m=resolution, ahead_m=ahead, behind_m=size * resolution - ahead,
+                      side_m=size * resolution / 2.0)
 
 
 class GridGeometry:

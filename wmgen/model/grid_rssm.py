@@ -44,20 +44,24 @@ def unflat(x: torch.Tensor, channels: int, cfg: GridConfig) -> torch.Tensor:
 @dataclass
 class GridObservation:
     """What the encoder gives the grid filter for a sequence: lifted inputs (B, T, F, Gh, Gw),
-    the paper's scene vector o_t (B, T, O), recorded ego-motion (B, T, 6) and speed (B, T, 1).
-    Indexing (``obs[:, t]``, ``obs[:, :w]``) indexes every field alike."""
+    the paper's scene vector o_t (B, T, O), recorded ego-motion (B, T, 6), speed (B, T, 1) and the
+    route raster (B, T, 1, Hb, Wb). Indexing (``obs[:, t]``, ``obs[:, :w]``) indexes every field alike."""
 
     lifted: torch.Tensor
     scene: torch.Tensor
     ego_motion: torch.Tensor
     speed: torch.Tensor
+    route: torch.Tensor
+
+    def _fields(self) -> tuple[torch.Tensor, ...]:
+        return self.lifted, self.scene, self.ego_motion, self.speed, self.route
 
     def __getitem__(self, index) -> GridObservation:
-        return GridObservation(self.lifted[index], self.scene[index], self.ego_motion[index], self.speed[index])
+        return GridObservation(*(x[index] for x in self._fields()))
 
     def unbind_time(self) -> list[GridObservation]:
         """The T single-step observations of a (B, T, ...) sequence."""
-        fields = [x.unbind(1) for x in (self.lifted, self.scene, self.ego_motion, self.speed)]
+        fields = [x.unbind(1) for x in self._fields()]
         return [GridObservation(*parts) for parts in zip(*fields)]
 
     @property
@@ -172,7 +176,7 @@ class GridEncoder(nn.Module):
         parts.append(F.grid_sample(torch.cat([r, known], 1), uv, align_corners=False))
         parts.append(self.coords.expand(b * t, -1, -1, -1))
         lifted = torch.cat(parts, 1).reshape(b, t, self.out_channels, self.cfg.rows, self.cfg.cols)
-        return GridObservation(lifted, scene, batch["ego_motion"], speed)
+        return GridObservation(lifted, scene, batch["ego_motion"], speed, route)
 
 
 class ConvGaussianHead(nn.Module):
@@ -262,10 +266,28 @@ class GridRSSM(nn.Module):
         return _call(self.prior_head, frozen, x)
 
 
-class GridPolicy(nn.Module):
-    """(s_t, H̃_t) grids → two strided convolutions → with the speed, an MLP → tanh action."""
+class RouteEmbedding(nn.Module):
+    """Route raster (N, 1, Hb, Wb) → (N, D): a 4-pixel patch convolution (it keeps the route's
+    position inside a patch, which pooling into cells loses), a strided one, a linear layer."""
 
-    def __init__(self, cfg: GridConfig, hidden_dim: int, layers: int) -> None:
+    def __init__(self, bev_size: int, dim: int = 64) -> None:
+        super().__init__()
+        side = -(-bev_size // 8)
+        self.net = nn.Sequential(
+            nn.Conv2d(1, 8, 4, stride=4), nn.SiLU(), nn.Conv2d(8, 16, 3, stride=2, padding=1), nn.SiLU(),
+            nn.Flatten(), nn.Linear(16 * side * side, dim), nn.SiLU(),
+        )
+        self.dim = dim
+
+    def forward(self, route: torch.Tensor) -> torch.Tensor:
+        return self.net(route)
+
+
+class GridPolicy(nn.Module):
+    """(s_t, H̃_t) grids → two strided convolutions → with the speed (and with ``policy_route``
+    the route raster's embedding), an MLP → tanh action."""
+
+    def __init__(self, cfg: GridConfig, hidden_dim: int, layers: int, bev_size: int = 0) -> None:
         super().__init__()
         self.cfg = cfg
         pc = cfg.policy_channels
@@ -274,13 +296,21 @@ class GridPolicy(nn.Module):
             nn.Conv2d(pc, pc, 3, stride=2, padding=1), nn.SiLU(),
         )
         cells = ((cfg.rows + 3) // 4) * ((cfg.cols + 3) // 4)
-        self.mlp = relu_mlp([pc * cells + 1] + [hidden_dim] * (layers - 1) + [2])
+        self.route = RouteEmbedding(bev_size) if cfg.policy_route else None
+        extra = self.route.dim if self.route is not None else 0
+        self.mlp = relu_mlp([pc * cells + 1 + extra] + [hidden_dim] * (layers - 1) + [2])
 
-    def forward(self, s: torch.Tensor, h: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    def forward(self, s: torch.Tensor, h: torch.Tensor, speed: torch.Tensor,
+                route: torch.Tensor | None = None) -> torch.Tensor:
         c = self.cfg
         x = torch.cat([unflat(s, c.state_channels, c), unflat(h, c.history_channels, c)], 1)
-        x = self.convs(x).flatten(1)
-        return torch.tanh(self.mlp(torch.cat([x, speed / SPEED_SCALE], -1)))
+        parts = [self.convs(x).flatten(1), speed / SPEED_SCALE]
+        if self.route is not None:
+            if route is None:
+                raise ValueError("this grid policy reads the route raster (grid.policy_route): pass the route "
+                                 "(B, 1, Hb, Wb); LatentState.route carries it (observe's final state, imagine)")
+            parts.append(self.route(route))
+        return torch.tanh(self.mlp(torch.cat(parts, -1)))
 
 
 def grid_layout(cfg: GridConfig, bev_size: int, bev_resolution: float, bev_ego_row: float,
@@ -299,6 +329,7 @@ __all__ = [
     "GridObservation",
     "GridPolicy",
     "GridRSSM",
+    "RouteEmbedding",
     "bev_points",
     "flat",
     "grid_layout",

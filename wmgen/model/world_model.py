@@ -185,7 +185,7 @@ OPTIONAL_FIELDS = frozenset({
     "encoder.scene_queries", "rssm.init_std", "loss.policy_kl_grad", "loss.history_kl_grad",
     "loss.kl_applied", "loss.recover_weight", "loss.recover_horizon", "loss.recover_push",
     "loss.recover_push_frames", "latent", "grid", "bev_resolution", "bev_ego_row", "cameras",
-    "range_beams", "range_max_m",
+    "range_beams", "range_max_m", "grid.policy_route",
 })
 """Fields added after the first checkpoints were written: when a config.json lacks one, its
 default reproduces what that older wmgen did. Any other missing field is an error."""
@@ -316,15 +316,21 @@ class LatentState:
     # deployment of the grid layout: the last frame's ViT tokens (B, 1, L, D), the next step's
     # motion cue, so that each frame goes through the featurizer once
     frame_tokens: torch.Tensor | None = None
+    # a grid policy with ``policy_route``: the route raster (B, 1, Hb, Wb) in the current ego frame
+    # (observed, or the last observed one moved with the imagined ego)
+    route: torch.Tensor | None = None
 
     def detach(self) -> "LatentState":
         speed = None if self.speed is None else self.speed.detach()
-        return LatentState(self.history.detach(), self.state.detach(), self.action.detach(), speed)
+        route = None if self.route is None else self.route.detach()
+        return LatentState(self.history.detach(), self.state.detach(), self.action.detach(), speed, route=route)
 
     def index(self, i) -> "LatentState":
-        speed = None if self.speed is None else self.speed[i]
-        tokens = None if self.frame_tokens is None else self.frame_tokens[i]
-        return LatentState(self.history[i], self.state[i], self.action[i], speed, tokens)
+        def pick(x):
+            return None if x is None else x[i]
+
+        return LatentState(self.history[i], self.state[i], self.action[i], pick(self.speed),
+                           pick(self.frame_tokens), pick(self.route))
 
 
 @dataclass
@@ -340,6 +346,7 @@ class Rollout:
     # p(s_t | sg(H_t-1), applied a_t-1), only when training with loss.kl_applied > 0
     prior_applied: Gaussian | None = None
     speeds: torch.Tensor | None = None  # v_t (B, T, 1), grid layout: observed, or integrated in imagination
+    routes: torch.Tensor | None = None  # the route raster each step's policy read (B, T, 1, Hb, Wb), grid layout
 
     @property
     def latents(self) -> torch.Tensor:
@@ -384,7 +391,11 @@ class WorldModel(nn.Module):
             )
             self.rssm = GridRSSM(cfg.grid, self.grid_encoder.out_channels, cfg.encoder.obs_dim,
                                  cfg.rssm.min_std, cfg.rssm.init_std)
-            self.policy = GridPolicy(cfg.grid, cfg.policy.hidden_dim, cfg.policy.layers)
+            self.policy = GridPolicy(cfg.grid, cfg.policy.hidden_dim, cfg.policy.layers, cfg.bev_size)
+            if cfg.grid.policy_route:
+                from wmgen.model.grid import GridGeometry, raster_grid
+
+                self.route_geometry = GridGeometry(raster_grid(cfg.bev_size, cfg.bev_resolution, cfg.bev_ego_row))
         else:
             self.rssm = RSSM(cfg.rssm, obs_dim=cfg.encoder.obs_dim)
             self.policy = DrivingPolicy(cfg.policy, cfg.rssm.state_dim, cfg.rssm.history_dim)
@@ -431,11 +442,22 @@ class WorldModel(nn.Module):
     # layout. ``h_cond`` is the history a step is conditioned on (``Rollout.histories``): for the
     # grid, H_{t-1} already moved into frame t.
 
-    def policy_action(self, s: torch.Tensor, h_cond: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
-        """a_t = π(s_t, H_{t-1}) (the grid's policy also reads the speed (B, 1))."""
+    def policy_action(self, s: torch.Tensor, h_cond: torch.Tensor, speed: torch.Tensor | None = None,
+                      route: torch.Tensor | None = None) -> torch.Tensor:
+        """a_t = π(s_t, H_{t-1}) (the grid's policy also reads the speed (B, 1), and with
+        ``grid.policy_route`` the route raster (B, 1, Hb, Wb))."""
         if self.grid:
-            return self.policy(s, h_cond, _need_speed(speed))
+            return self.policy(s, h_cond, _need_speed(speed), route)
         return self.policy(s, h_cond)
+
+    def route_step(self, route: torch.Tensor | None, action: torch.Tensor, speed: torch.Tensor | None
+                   ) -> torch.Tensor | None:
+        """The route raster of step t moved into the ego frame of step t+1 by the kinematic bicycle
+        of a_t at v_t (what ``prior_step`` does to the history); unchanged where no policy reads it."""
+        if route is None or not (self.grid and self.cfg.grid.policy_route):
+            return route
+        motion, _ = bicycle(action, _need_speed(speed))
+        return self.route_geometry.warp(route, motion)
 
     def history_step(self, h_cond: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """H_t from the history step t was conditioned on, s_t and a_t."""
@@ -551,7 +573,7 @@ class WorldModel(nn.Module):
                 if p_switch > 0 and t > 0:
                     use_prior = torch.rand(b, 1, generator=generator, device=s.device) < p_switch
                     s = torch.where(use_prior, prior.rsample(generator), s)
-            a = self.policy(s, h_obs, o.speed)
+            a = self.policy(s, h_obs, o.speed, o.route)
             states.append(s)
             hists.append(h_obs)
             acts.append(a)
@@ -561,8 +583,8 @@ class WorldModel(nn.Module):
         return Rollout(
             states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
             prior=_stack(priors) if priors else None, posterior=_stack(posts),
-            final=LatentState(h, states[-1], a_policy, v_prev),
-            prior_applied=_stack(priors_applied) if priors_applied else None, speeds=obs.speed,
+            final=LatentState(h, states[-1], a_policy, v_prev, route=steps[-1].route),
+            prior_applied=_stack(priors_applied) if priors_applied else None, speeds=obs.speed, routes=obs.route,
         )
 
     def forward(self, batch: dict, generator: torch.Generator | None = None):
@@ -665,8 +687,8 @@ class WorldModel(nn.Module):
             o = self.encode(batch)[:, 0]
             h_obs = self.rssm.warp(state.history, planar_motion(ego_motion))
             s = self.rssm.posterior(o, h_obs, state.action).mean
-            a = self.policy(s, h_obs, speed)
-            return a, LatentState(self.rssm.history(h_obs, s), s, a, speed, tokens)
+            a = self.policy(s, h_obs, speed, o.route)
+            return a, LatentState(self.rssm.history(h_obs, s), s, a, speed, tokens, o.route)
         obs = self.encoder(
             rgb[:, None], route[:, None], speed[:, None], ego_motion[:, None], intrinsics, extrinsics,
             prev_rgb=prev_rgb,
@@ -689,15 +711,16 @@ class WorldModel(nn.Module):
         ``sample`` draws from the prior instead of taking its mean. The grid layout needs
         ``state.speed``: the bicycle model moves the grid by the action at that speed.
         """
-        h, a_prev, v = state.history, state.action, state.speed
+        h, a_prev, v, route = state.history, state.action, state.speed, state.route
         if self.grid:
             _need_speed(v)
         states, hists, acts, priors = [], [], [], []
-        speeds = []
+        speeds, routes = [], []
         for k in range(horizon):
+            route = self.route_step(route, a_prev, v)
             prior, h, v = self.prior_step(h, a_prev, v)
             s = prior.rsample(generator) if sample else prior.mean
-            a = self.policy_action(s, h, v)
+            a = self.policy_action(s, h, v, route)
             if isinstance(actions, torch.Tensor):
                 a = actions[:, k]
             elif actions is not None:
@@ -707,14 +730,37 @@ class WorldModel(nn.Module):
             acts.append(a)
             priors.append(prior)
             speeds.append(v)
+            routes.append(route)
             h = self.history_step(h, s, a)
             a_prev = a
         return Rollout(
             states=torch.stack(states, 1), histories=torch.stack(hists, 1), actions=torch.stack(acts, 1),
-            prior=_stack(priors), posterior=None, final=LatentState(h, states[-1], a_prev, v),
+            prior=_stack(priors), posterior=None, final=LatentState(h, states[-1], a_prev, v, route=route),
             speeds=torch.stack(speeds, 1) if self.grid else None,
+            routes=torch.stack(routes, 1) if route is not None else None,
         )
 
     @torch.no_grad()
     def decode(self, rollout: Rollout, **options) -> DecodedFrames:
         return self.decoder.decode(rollout.latents, **options)
+
+    # ------------------------------------------------------------------ folders
+
+    def save_pretrained(self, folder, sensors: dict | None = None, provenance: dict | None = None):
+        """Write config.json + model.safetensors + provenance.json into ``folder`` (layout in
+        ``wmgen.model.pretrained``); ``sensors``: the SensorConfig (or dict) it renders for.
+        Returns the folder's Path."""
+        from wmgen.model.pretrained import save_world_model
+
+        return save_world_model(self, folder, sensors, provenance)
+
+    @classmethod
+    def from_pretrained(cls, folder, device: str | torch.device = "cpu") -> "WorldModel":
+        """The model of a folder written by ``save_pretrained`` or ``wmgen train`` (a run resolves
+        to its latest step), in eval mode, with ``.sensors``: the sensor config (a dict) it was
+        trained on, or None; ``wmgen.model.pretrained.load_world_model`` also gives the provenance."""
+        from wmgen.model.pretrained import load_world_model
+
+        model, meta = load_world_model(folder, device)
+        model.sensors = meta.get("sensors")
+        return model

@@ -50,7 +50,7 @@ def project_points(camera: CameraConfig, points_ego: np.ndarray) -> tuple[np.nda
 def bev_cells_in_view(sensors: SensorConfig, height_m: float = 0.0) -> np.ndarray:
     """(size, size) bool over ``sensors``' BEV raster: the cells whose centre, ``height_m`` above
     the ground, projects inside the image of at least one camera (in front of it). Occlusion is
-    not modelled. ``benchmarks/bev_visibility.py`` bounds a camera-only decoder's BEV with it."""
+    not modelled. ``research/bev_visibility.py`` bounds a camera-only decoder's BEV with it."""
     bev = sensors.bev
     rows, cols = np.meshgrid(np.arange(bev.size) + 0.5, np.arange(bev.size) + 0.5, indexing="ij")
     # the inverse of BEVConfig.ego_to_pixel: col = size/2 - y/res, row = ego_row*size - x/res

@@ -123,7 +123,7 @@ class RangeSensorConfig:
 
     beams: int = 360  # evenly spaced over 360°
     # no return reads this [m]; 125 m returns the leader on 97 % of the highway expert's braking
-    # frames, 100 m on 78 % (its rear bumper is beyond 100 m on the rest; benchmarks/expert_lookahead.py)
+    # frames, 100 m on 78 % (its rear bumper is beyond 100 m on the rest; research/expert_lookahead.py)
     max_range_m: float = 125.0
     range_noise_m: float = 0.1  # Gaussian σ of each return's range [m]
     dropout: float = 0.02  # probability that a beam returns nothing
@@ -208,7 +208,7 @@ SENSOR_PRESETS: dict[str, SensorConfig] = {
         range=RangeSensorConfig(),
     ),
     # ``small`` that sees the car the expert brakes for (docs/results.md, "Why"). On the
-    # highway that car is a median 57 m ahead (quartiles 53-67 m; benchmarks/expert_lookahead.py):
+    # highway that car is a median 57 m ahead (quartiles 53-67 m; research/expert_lookahead.py):
     # 1 px wide in the 90° camera and beyond the small BEV's 24 m. A second, 30° camera pitched
     # to the horizon draws it 4 px wide, and a BEV at 1.25 m/px with the ego low in it reaches
     # 70 m ahead (10 m behind, 40 m either side), so the decoder's loss covers it.

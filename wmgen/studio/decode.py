@@ -310,10 +310,10 @@ def run_decode(cfg: DecodeConfig) -> dict:
     """Render every episode of ``cfg`` (module docstring); returns the summary it writes."""
     from tqdm import tqdm
 
-    from wmgen.training.checkpoint import load_model
+    from wmgen.model.pretrained import load_world_model
 
     check_output_dir(cfg.out, overwrite=cfg.overwrite, own=SUMMARY)  # before anything is loaded
-    model, meta = load_model(cfg.checkpoint)
+    model, meta = load_world_model(cfg.checkpoint)
     scripts = [parse_action_script(s) for s in cfg.imagine]  # bad scripts fail before any work
     if scripts:
         require_prior(model, f"checkpoint {meta['path']}")

@@ -4,8 +4,8 @@
 
 * the model's own decoder name (``stylegan`` for every shipped checkpoint) without a
   checkpoint folder = ``model.decoder``, the one trained jointly in the ELBO;
-* any registered name with a folder (``wmgen train-decoder`` writes one: ``decoder.json``
-  + ``decoder.safetensors``) = that decoder, loaded and checked against the model
+* any registered name with a folder (``wmgen train-decoder`` writes one; ``Decoder.from_pretrained``
+  loads it) = that decoder, loaded and checked against the model
   (its latent size and output geometry must match);
 * a post-hoc decoder (e.g. ``diffusion``) without a folder is an error naming the flag.
 
@@ -43,7 +43,7 @@ def resolve_decoder(
 
     ``checkpoint`` may be a decoder folder or a ``wmgen train-decoder`` run (resolved through
     its latest.json). With ``model_checkpoint`` (the world model's folder) a decoder that
-    records the world model it was trained on (``world_model.json``) is checked to be
+    records the world model it was trained on (config.json's ``world_model``) is checked to be
     that one, weights and all.
     """
     names = registered_decoders()
@@ -57,20 +57,15 @@ def resolve_decoder(
             f"{model.cfg.decoder!r}); pass --decoder-checkpoint DIR, a folder written by "
             f"`wmgen train-decoder --decoder {name}` for this world model"
         )
-    from wmgen.decoders.registry import load_decoder
-    from wmgen.training.decoder_train import (
-        WORLD_MODEL_FILE,
-        check_decoder_for_model,
-        resolve_decoder_folder,
-    )
+    from wmgen.decoders.pretrained import resolve_decoder_folder, world_model_record
 
     path = Path(checkpoint)
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: decoder folder does not exist (--decoder-checkpoint)")
     path = resolve_decoder_folder(path)
-    if model_checkpoint is not None and (path / WORLD_MODEL_FILE).is_file():
-        check_decoder_for_model(path, model_checkpoint)
-    decoder = load_decoder(path)
+    # a decoder that records its world model is checked against it; one saved on its own is not
+    bound = model_checkpoint is not None and world_model_record(path) is not None
+    decoder = Decoder.from_pretrained(path, world_model=model_checkpoint if bound else None)
     if decoder.name != name:
         raise WmgenError(
             f"{path}: holds a {decoder.name!r} decoder, not {name!r}; pass --decoder "

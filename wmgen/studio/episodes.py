@@ -20,7 +20,7 @@ extrinsics      (NCAM, 4, 4)            float32  camera-to-ego T_E_C [m]
 ==============  ======================  =======  ==========================================
 
 ``model_batch`` turns a slice of it into the batch layout every model call expects
-(``wmgen.data.dataset.EpisodeWindowDataset``, with batch dimension 1).
+(``wmgen.data.batch.ModelBatch``, as ``EpisodeWindowDataset`` gives it, with batch dimension 1).
 ``check_sensors`` compares an episode's sensor config with a checkpoint's.
 """
 
@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from wmgen.data.batch import ModelBatch
 from wmgen.errors import WmgenError
 
 
@@ -242,10 +243,8 @@ def check_model_shapes(ep: RealEpisode, model) -> None:
         )
 
 
-def model_batch(
-    ep: RealEpisode, start: int = 0, stop: int | None = None
-) -> dict[str, torch.Tensor]:
-    """Frames ``start .. stop-1`` of ``ep`` as a model batch (B = 1, T = stop - start):
+def model_batch(ep: RealEpisode, start: int = 0, stop: int | None = None) -> ModelBatch:
+    """Frames ``start .. stop-1`` of ``ep`` as a ``ModelBatch`` (B = 1, T = stop - start):
 
     rgb (1, T, NCAM, 3, H, W) float32 [0, 1]; bev (1, T, Hb, Wb) int64; route
     (1, T, 1, Hb, Wb) float32 {0, 1}; speed (1, T, 1); action (1, T, 2) (the expert's
@@ -267,7 +266,7 @@ def model_batch(
     def t(x: np.ndarray, dtype=np.float32) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(x, dtype=dtype))[None]
 
-    batch = {
+    batch: ModelBatch = {
         "rgb": torch.from_numpy(rgb)[None],
         "bev": t(ep.bev[s], np.int64),  # (1, T, Hb, Wb)
         "route": t(ep.route[s][:, None]),  # (1, T, 1, Hb, Wb)
