@@ -9,6 +9,10 @@
   (its latent size and output geometry must match);
 * a post-hoc decoder (e.g. ``diffusion``) without a folder is an error naming the flag.
 
+``shipped_decoders(checkpoint)`` lists the decoder folders trained for a world-model folder, best
+first: those its ``decoders.json`` names, else every sibling folder that records this world model;
+the studio commands render with the first one unless told otherwise.
+
 ``decode_latents(decoder, latents, steps, reference=...)`` returns ``DecodedFrames`` (rgb
 (B, T, NCAM, 3, H, W) in [0, 1], bev_logits (B, T, C, Hb, Wb)); ``steps`` (sampling steps)
 reaches decoders whose ``decode`` takes it (diffusion) and is ignored by the others;
@@ -74,6 +78,50 @@ def resolve_decoder(
         )
     check_decoder_fits(decoder, model, str(path))
     return decoder.eval()
+
+
+DECODERS_MANIFEST = "decoders.json"  # in a world-model folder: {"decoders": [folder, ...]}, best first
+
+
+def shipped_decoders(checkpoint: str | os.PathLike) -> list[Path]:
+    """The decoder folders trained for the world model in ``checkpoint``, best first.
+
+    With ``<checkpoint>/decoders.json`` — ``{"decoders": ["../small-wm-stylegan", ...]}``, paths
+    relative to the checkpoint folder, in the order to prefer them — its folders, each checked to
+    have been trained on this world model (a mismatch is an error naming the manifest). Without it,
+    every sibling folder of ``checkpoint`` whose decoder records this world model's weights, by name.
+    """
+    import json
+
+    from wmgen.decoders.pretrained import check_decoder_for_model, is_decoder_folder, world_model_record
+
+    folder = Path(checkpoint)
+    manifest = folder / DECODERS_MANIFEST
+    if manifest.is_file():
+        try:
+            listed = json.loads(manifest.read_text())["decoders"]
+        except (ValueError, KeyError, TypeError) as e:
+            raise WmgenError(f"{manifest}: expected {{\"decoders\": [folder, ...]}} ({e}); fix or delete it") from None
+        if not isinstance(listed, list) or not all(isinstance(p, str) for p in listed):
+            raise WmgenError(f"{manifest}: field 'decoders' must be a list of folder paths")
+        found = []
+        for rel in listed:
+            path = (folder / rel).resolve()
+            if not is_decoder_folder(path):
+                raise WmgenError(f"{manifest}: {rel!r} is not a decoder folder ({path}); fix the list")
+            check_decoder_for_model(path, folder)
+            found.append(path)
+        return found
+    found = []
+    for sibling in sorted(p for p in folder.resolve().parent.iterdir() if p.is_dir() and p != folder.resolve()):
+        if not is_decoder_folder(sibling) or world_model_record(sibling) is None:
+            continue
+        try:
+            check_decoder_for_model(sibling, folder)
+        except ValueError:
+            continue  # trained for another world model
+        found.append(sibling)
+    return found
 
 
 def check_decoder_fits(decoder: Decoder, model, where: str = "the decoder") -> None:
