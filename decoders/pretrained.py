@@ -27,8 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-
 from wmgen.decoders.base import Decoder
+
 from wmgen.errors import WmgenError
 from wmgen.fileio import atomic_write_json, latest_step
 
@@ -142,6 +142,7 @@ def save_pretrained_decoder(
     decoder's state dict (a trainer's EMA weights); ``provenance_info`` defaults to the current
     wmgen version, git commit and command. Returns the folder."""
     from wmgen.decoders.registry import decoder_state
+
     from wmgen.model.pretrained import provenance, save_weights
 
     folder = Path(folder)
@@ -204,7 +205,6 @@ def load_pretrained_decoder(
     (a world-model folder) it is first checked to have been trained on that model
     (``check_decoder_for_model``); ``expect``: the class it must be (``from_pretrained``'s)."""
     from safetensors.torch import load_file
-
     from wmgen.decoders.registry import decoder_from_state
 
     found = read_decoder_folder(folder)

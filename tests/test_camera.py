@@ -7,8 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from _sensor_scenes import scene, straight_road
+
 from wmgen.sim.appearance import APPEARANCES, HELDOUT_APPEARANCES, TRAIN_APPEARANCES, get_appearance
 from wmgen.sim.camera import bev_cells_in_view, project_points, vehicle_colors
 from wmgen.sim.config import SENSOR_PRESETS, CameraConfig, SensorConfig

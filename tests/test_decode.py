@@ -381,6 +381,7 @@ def test_shipped_posthoc_decoders_belong_to_the_shipped_world_model(name):
     if not (root / f"small-wm-{name}" / "config.json").is_file():
         pytest.skip(f"checkpoints/small-wm-{name} is not in this checkout")
     from wmgen.decoders import Decoder
+
     from wmgen.model.world_model import WorldModel
 
     model = WorldModel.from_pretrained(root / "small-wm")

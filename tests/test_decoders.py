@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from wmgen.decoders import DECODERS, DecoderSpec, build_decoder, load_decoder, save_decoder
 from wmgen.decoders.registry import decoder_class
 
@@ -57,6 +56,7 @@ def test_save_load_is_identical(decoder, tmp_path):
 
 def test_decodes_an_imagined_rollout():
     from test_model import fake_batch, tiny_config
+
     from wmgen.model.world_model import WorldModel
 
     torch.manual_seed(0)
@@ -78,7 +78,6 @@ def test_unknown_decoder_lists_the_known_ones(tmp_path):
 
 def test_modulated_conv_equals_stylegan2_per_sample_weights():
     import torch.nn.functional as F
-
     from wmgen.decoders.stylegan.model import ModulatedConv2d
 
     torch.manual_seed(0)

@@ -435,9 +435,9 @@ def test_the_viewer_streams_a_temporal_decoder(tiny_checkpoint, tiny_dataset, mo
     """The viewer renders a streaming decoder through ``stream()``: frame by frame the same as one
     stream pushed along the timeline, one push per new step, a bounded number after a change."""
     import numpy as np
+    from wmgen.decoders.diffusion import DiffusionStream
     from wmgen.viewer.app import ViewerSession
 
-    from wmgen.decoders.diffusion import DiffusionStream
     from wmgen.model.pretrained import load_world_model
     from wmgen.studio.decoding import reference_frame
 

@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
-
 from wmgen.decoders import DECODERS, Decoder, build_decoder
 from wmgen.decoders.pretrained import DecoderMismatchError
+
 from wmgen.fileio import file_sha256
-from wmgen.model.pretrained import CheckpointError, load_world_model, world_model_fingerprint
 from wmgen.model.presets import model_preset
+from wmgen.model.pretrained import CheckpointError, load_world_model, world_model_fingerprint
 from wmgen.model.world_model import WorldModel
 from wmgen.sim.config import SENSOR_PRESETS, SensorConfig
 

@@ -9,8 +9,8 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-
 from _sensor_scenes import scene
+
 from wmgen.cli import main
 from wmgen.data.dataset import EpisodeWindowDataset
 from wmgen.data.format import read_drive, shard_entry, validate_shard, write_shard

@@ -135,7 +135,8 @@ def _webm_frames(uri: str, path: Path) -> tuple[int, int]:
 
 def test_videos_are_webm_that_decode(tiny_report, tmp_path):
     html, _ = tiny_report
-    uris = [a["src"] for t, a in _parse(html).tags if t == "source"]
+    tags = _parse(html).tags
+    uris = [a["src"] for t, a in tags if t == "source"]
     assert len(uris) == 4 + FIDELITY_CLIPS  # one per push, then the worst forks (sections in page order)
     frames, width = _webm_frames(uris[1], tmp_path / "push.webm")
     assert frames == 8  # the horizon
@@ -143,6 +144,21 @@ def test_videos_are_webm_that_decode(tiny_report, tmp_path):
     frames, width = _webm_frames(uris[4], tmp_path / "fork.webm")
     assert frames == 11  # the last real frame and 1 s at 10 Hz
     assert width >= 4 * 2 * 32  # four 32-px tiles (two cameras, two BEVs), each at least doubled
+
+
+def test_clip_elements_are_at_least_twice_the_sensor_size(tiny_report, tmp_path):
+    html, _ = tiny_report
+    tags = _parse(html).tags
+    videos = [a for t, a in tags if t == "video"]
+    uris = [a["src"] for t, a in tags if t == "source"]
+    assert len(videos) == len(uris) == 4 + FIDELITY_CLIPS
+    for i, (v, uri) in enumerate(zip(videos, uris)):
+        native, w, h = int(v["data-native"]), int(v["width"]), int(v["height"])
+        assert native == 32  # the tiny preset's camera and BEV
+        assert h >= 2 * native, v  # every tile is at least doubled: the element's height is one tile
+        tiles = 2 if i < 4 else 4  # camera | BEV; imagined and simulated camera | BEV
+        assert w >= tiles * 2 * native, v
+        assert _webm_frames(uri, tmp_path / f"{i}.webm")[1] == w  # the element shows the frames 1:1
 
 
 def _section_html(html: Path, sid: str) -> str:
@@ -271,6 +287,11 @@ def test_page_opens_in_headless_chromium(tiny_report):
             widths = page.evaluate(
                 "() => Array.from(document.querySelectorAll('section#fidelity video')).map(v => v.videoWidth)")
             assert all(w >= 4 * 2 * 32 for w in widths), widths
+            # every clip is laid out at least twice the sensor's size (data-native px) on the page
+            shown = page.evaluate("""() => Array.from(document.querySelectorAll('video')).map(v => ({
+                w: v.clientWidth, h: v.clientHeight, native: Number(v.dataset.native)}))""")
+            assert all(v["native"] > 0 and v["h"] >= 2 * v["native"] and v["w"] >= 2 * 2 * v["native"]
+                       for v in shown), shown
             assert "Verdict:" in page.inner_text("section#fidelity")
             assert all(u.startswith(("file://", "data:")) for u in requests), requests
         finally:
@@ -383,6 +404,43 @@ def test_offset_is_measured_from_the_start_lane_not_the_road_centre():
     assert hold["peak_lateral_m"] <= 0.3 and hold["recovered"] is None and hold["steps_to_recover"] is None
 
 
+def _real_highway_drive(disturb: str = ""):
+    """A short real expert drive on the report's first evaluation seed of highway, small sensors
+    (those of checkpoints/small-wm); ``disturb`` e.g. "-30@10:3" (a right push at frame 10)."""
+    from wmgen.eval.runner import EVAL_SEED_BASE
+    from wmgen.sim.config import SENSOR_PRESETS
+    from wmgen.studio.episodes import drive_fresh
+
+    sensors = SENSOR_PRESETS["small"]
+    return drive_fresh("highway", EVAL_SEED_BASE, 30, sensors, "clear", disturb=disturb), sensors.bev
+
+
+def test_no_push_real_drive_holds_its_lane_by_the_reports_offset():
+    # the counterfactuals' own reading (analysis.offsets_from_push_lane) on a real drive's BEV
+    # frames: a straight highway drive without a push stays well inside the ±0.75 m band
+    ep, bev = _real_highway_drive()
+    t = 9  # the frame the report's pushes start after (--warmup 10)
+    start, lane, poses = analysis.offsets_from_push_lane(ep.bev[t], ep.bev[t + 1:], bev.resolution, bev.ego_row)
+    assert lane is not None and all(p is not None for p in poses)
+    hold = analysis.recovery_in_imagination(poses, [False] * len(poses), None, 0.75, 5.0)
+    assert hold["peak_lateral_m"] <= 0.5 * bev.resolution + 1e-6  # half a BEV pixel of quantisation
+    assert hold["recovered"] is None and hold["steps_to_recover"] is None  # no push: nothing to recover from
+    # against the simulator: the ego's sideways motion since the push frame (a straight road along x)
+    for k, p in enumerate(poses, start=t + 1):
+        truth = float(ep.ego_pose[k, 1] - ep.ego_pose[t, 1]) + start.lateral_m
+        assert abs(p.lateral_m - truth) <= 0.5 * bev.resolution + 1e-6, k
+
+
+def test_pushed_real_drive_leaves_the_band_by_the_reports_offset():
+    # the same reading is not blind: a right push carries the real ego out of the band and back
+    ep, bev = _real_highway_drive("-30@10:3")
+    t = 9
+    _, lane, poses = analysis.offsets_from_push_lane(ep.bev[t], ep.bev[t + 1:], bev.resolution, bev.ego_row)
+    lat = [p.lateral_m for p in poses if p is not None]
+    assert lane is not None and min(lat) < -2.0  # pushed right, most of a lane
+    assert abs(lat[-1]) < 0.75  # the expert steers back into its lane
+
+
 def _cells(html: Path, sid: str) -> list[list[str]]:
     """The text of every row of the section's first table (header row first)."""
     rows = re.findall(r"<tr>(.*?)</tr>", _section_html(html, sid), re.DOTALL)
@@ -400,9 +458,11 @@ def test_rows_without_a_push_claim_no_recovery(tiny_report):
         if not pushed:
             assert row["imagined"]["recovered"] is None and row["imagined"]["steps_to_recover"] is None
             assert row["real"]["recovered"] is None and row["real"]["peak_deviation_m"] is None
-            assert cells[head.index("imagined: recovered")] == "no push"
-            assert cells[head.index("simulator: recovered")] == "no push"
+            none = "no push" if row["push"] == "hold" else "no steering push"  # brake: a push, but no steering
+            assert cells[head.index("imagined: recovered")] == none
+            assert cells[head.index("simulator: recovered")] == none
             assert cells[head.index("steps to recover")] == "–"
+            assert "yes" not in (cells[head.index("imagined: recovered")], cells[head.index("simulator: recovered")])
     for f in report["summary"]["findings"]:
         assert not re.search(r"(hold|brake): .*recover", f["text"]) or "did not" not in f["text"], f
 
@@ -416,19 +476,22 @@ def test_every_table_states_its_n_and_one_seed_cells_show_it(tiny_report):
         assert t.startswith("<caption>n = "), t[:80]
     agent = report["sections"]["closed_loop"]["agents"][0]
     assert agent["seed_groups"] == 1 and all(s["n"] == 1 for s in agent["summary"].values())
+    assert agent["drives"] == 1 and agent["summary"]["driving_score"]["count"] == 1  # --scenarios highway
     body = _section_html(html, "closed_loop")
     assert "±" not in body.split("<table>")[1].split("</table>")[0]
     for cells in _cells(html, "closed_loop")[1:]:
-        assert cells[1] == "–" or cells[1].endswith("(n = 1)"), cells
+        assert cells[1] == "–" or re.search(r" \(n = \d+ (drives?|(recovered )?push(es)?), 1 seed group\)$",
+                                           cells[1]), cells
+    assert _cells(html, "closed_loop")[1][1].endswith("(n = 1 drive, 1 seed group)")
 
 
 def test_closed_loop_cells_show_spread_only_over_several_seed_groups():
     from wmgen.report.html import Page
     from wmgen.report.html_sections import closed_loop
 
-    agents = [{"label": "A", "kind": "wm", "seed_groups": 3, "drives_per_group": 2, "setting": "",
-               "summary": {"crashed": {"mean": 0.5, "std": 0.1, "n": 3}, "time_to_recover_s": {
-                   "mean": 1.2, "std": 0.0, "n": 1}}}]
+    agents = [{"label": "A", "kind": "wm", "seed_groups": 3, "drives": 6, "drives_per_group": 2, "setting": "",
+               "summary": {"crashed": {"mean": 0.5, "std": 0.1, "n": 3, "count": 6}, "time_to_recover_s": {
+                   "mean": 1.2, "std": 0.0, "n": 1, "count": 1}}}]
     sec = {"source": "x", "agents": agents, "rows": [{"label": "crash", "key": "crashed", "scale": 100.0,
                                                        "format": "{:.1f}"},
                                                       {"label": "ttr", "key": "time_to_recover_s", "scale": 1.0,
@@ -436,8 +499,31 @@ def test_closed_loop_cells_show_spread_only_over_several_seed_groups():
     html = closed_loop(sec, Page({"sections": {"closed_loop": sec}}))
     crash, ttr = [re.sub(r"<[^>]+>", "", r) for r in re.findall(r"<tr><td>.*?</tr>", html)]
     assert "50.0 ± 10.0" in crash and "n =" not in crash  # n = the column's 3 groups, stated in the caption
-    assert "1.20 (n = 1)" in ttr and "±" not in ttr
-    assert "<caption>n = seed groups per column: A 3 (2 drive(s) each)" in re.sub(r"<span[^>]*>|</span>", "", html)
+    assert "1.20 (n = 1 recovered push, 1 seed group)" in ttr and "±" not in ttr
+    assert "<caption>n = per column: A 6 drives in 3 seed groups (2 per group)" in \
+        re.sub(r"<span[^>]*>|</span>", "", html)
+
+
+def test_one_seed_group_cells_count_drives_and_pushes():
+    from wmgen.report.html import Page
+    from wmgen.report.html_sections import closed_loop
+    from wmgen.report.sections import _over, closed_loop_count
+
+    drives = [{"driving_score": 0.4, "pushes": [{"recovered": True, "time_to_recover_s": 4.7}]},
+              {"driving_score": 0.6, "pushes": [{"recovered": False, "time_to_recover_s": None}]}]
+    assert [closed_loop_count(drives, k) for k in ("driving_score", "recovery_rate", "time_to_recover_s")] == \
+        [2, 2, 1]
+    agent = {"label": "World model", "kind": "wm", "seed_groups": 1, "drives": 2, "drives_per_group": 2,
+             "setting": "", "summary": {"driving_score": {"mean": 0.5, "std": 0.0, "n": 1, "count": 2},
+                                        "recovery_rate": {"mean": 0.5, "std": 0.0, "n": 1, "count": 2}}}
+    sec = {"source": "x", "agents": [agent], "rows": [
+        {"label": "score", "key": "driving_score", "scale": 1.0, "format": "{:.2f}"},
+        {"label": "recovered", "key": "recovery_rate", "scale": 1.0, "format": "{:.2f}"}]}
+    html = closed_loop(sec, Page({"sections": {"closed_loop": sec}}))
+    score, rec = [re.sub(r"<[^>]+>", "", r) for r in re.findall(r"<tr><td>.*?</tr>", html)]
+    assert score == "score0.50 (n = 2 drives, 1 seed group)" and "±" not in score
+    assert rec == "recovered0.50 (n = 2 pushes, 1 seed group)"
+    assert _over(agent, "recovery_rate") == "(n = 2 pushes, 1 seed group)"
 
 
 def _fake_view(name, appearance, heldout, kl):
@@ -466,6 +552,26 @@ def test_headline_counts_the_surprising_frames_the_flag_counts():
     head = summarise({"sections": {"surprise": sec}})["headline"]
     flag = next(f for f in sec["flags"] if "training-appearance frames exceed" in f)
     assert head["kl_frames_above"] == int(flag.split()[0]) == 1
+
+
+def test_report_headline_and_flags_agree(tiny_report):
+    html, report = tiny_report
+    from wmgen.report.sections import surprising_frames
+
+    secs, head = report["sections"], report["summary"]["headline"]
+    above, total = surprising_frames(secs["surprise"]["per_appearance"])
+    assert head["kl_frames_above"] == secs["surprise"]["frames_above"] == above
+    flags = [f for f in secs["surprise"]["flags"] if "training-appearance frames exceed" in f]
+    assert [int(f.split()[0]) for f in flags] == ([above] if above else [])
+    if above:
+        assert flags[0].startswith(f"{above} of {total} training-appearance frames")
+    assert head["safety_failures"] == sum(len(s["safety"]) for s in secs.values())
+    # the page's summary shows the same safety failures, first and one bullet each
+    items = re.findall(r'<li( class="safety")?>(.*?)</li>', _section_html(html, "summary"))
+    n = head["safety_failures"]
+    assert [bool(c) for c, _ in items] == [True] * n + [False] * (len(items) - n)
+    if n:
+        assert report["summary"]["findings"][0]["severity"] == "safety"
 
 
 def test_findings_are_ordered_by_severity_safety_first():

@@ -125,10 +125,10 @@ def _load(cfg: FidelityConfig):
     """(model, decoder, sensors, meta) of the checkpoint; WmgenError for a BC checkpoint."""
     import torch
 
+    from wmgen.model.pretrained import load_world_model
     from wmgen.sim.config import SensorConfig
     from wmgen.studio.decoding import resolve_decoder
     from wmgen.studio.imagine import require_prior
-    from wmgen.model.pretrained import load_world_model
 
     model, meta = load_world_model(cfg.checkpoint)
     require_prior(model, f"{cfg.checkpoint}")

@@ -168,6 +168,20 @@ def offset_from_start_lane(p: LanePose | None, lane: StartLane | None) -> LanePo
     return replace(p, lateral_m=float(placed), basis="edge")
 
 
+def offsets_from_push_lane(
+    push_bev: np.ndarray, bevs, resolution: float, ego_row: float,
+) -> tuple[LanePose | None, StartLane | None, list[LanePose | None]]:
+    """The lateral offsets the counterfactuals report: the lane the ego was in at the push, read
+    from ``push_bev`` (the real BEV of the frame the push starts after), and every raster of
+    ``bevs`` (decoded or real, (H, W) each) read against that lane.
+
+    Returns (the push frame's own reading, its lane, one ``offset_from_start_lane`` per raster).
+    """
+    start = lane_pose(push_bev, resolution, ego_row)
+    lane = start_lane(start)
+    return start, lane, [offset_from_start_lane(lane_pose(b, resolution, ego_row), lane) for b in bevs]
+
+
 def back_in_lane(p: LanePose, lateral_m: float, heading_deg: float) -> bool:
     """The recovery test of one step (``p`` measured from the start lane): near its centre and
     aligned with it."""

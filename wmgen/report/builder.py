@@ -195,13 +195,12 @@ def build_report(cfg: ReportConfig) -> dict:
 
 
 def _build(cfg: ReportConfig) -> dict:
+    from wmgen.fileio import check_output
+    from wmgen.model.pretrained import load_world_model
     from wmgen.report import core
     from wmgen.report.html import write_html
     from wmgen.report.sections import summarise
     from wmgen.sim.config import SensorConfig
-    from wmgen.training.checkpoint import load_model
-
-    from wmgen.fileio import check_output
 
     t0 = time.perf_counter()
     out = Path(cfg.out)
@@ -213,7 +212,7 @@ def _build(cfg: ReportConfig) -> dict:
         if not Path(p).is_file():
             raise FileNotFoundError(f"--results {p}: file not found (write one with `wmgen eval --out`)")
         load_results(p)  # a file of the wrong shape is named before any work
-    model, meta = load_model(cfg.checkpoint)
+    model, meta = load_world_model(cfg.checkpoint)
     if not meta.get("sensors"):
         raise WmgenError(f"{cfg.checkpoint}: the checkpoint records no sensor config; retrain it with this wmgen")
     decoder = core.resolve_decoder(model, cfg.decoder, cfg.decoder_checkpoint)

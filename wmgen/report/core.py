@@ -62,3 +62,8 @@ def webm_data_uri(frames: np.ndarray, fps: int = 10) -> str:
     return "data:video/webm;base64," + base64.b64encode(webm_bytes(frames, fps)).decode("ascii")
 
 
+def clip_item(frames: np.ndarray, native: int, caption: str, fps: int = 10) -> dict:
+    """A clip for the page: its WebM data URI, its frame size (the size the page shows it at) and
+    ``native``, the sensor's own tile height in pixels (``media.clip_tile`` makes tiles >= 2x that)."""
+    return {"uri": webm_data_uri(frames, fps), "width": int(frames.shape[2]), "height": int(frames.shape[1]),
+            "native": int(native), "caption": caption}

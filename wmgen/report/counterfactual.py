@@ -67,8 +67,9 @@ def _state_after(view, t: int, model):
     if t + 1 >= r.states.shape[1]:
         return r.final
     speed = None if r.speeds is None else r.speeds[:, t]
+    route = None if r.routes is None else r.routes[:, t]
     return LatentState(model.history_step(r.histories[:, t], r.states[:, t], r.actions[:, t]), r.states[:, t],
-                       r.actions[:, t], speed)
+                       r.actions[:, t], speed, route=route)
 
 
 def _imagine(ctx, view, t: int, push: str) -> dict:
@@ -79,12 +80,10 @@ def _imagine(ctx, view, t: int, push: str) -> dict:
     rollout = core.imagine(ctx.model, _state_after(view, t, ctx.model), ctx.cfg.horizon, core.PUSH_SCRIPTS[push])
     dec = core.decode_latents(ctx.decoder, rollout.latents, reference=core.reference_frame(view.ep.rgb[0]))
     bev = dec.bev[0].numpy()  # (H, Hb, Wb)
-    res, ego_row = ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row
     footprint = analysis.ego_footprint(view.ep.bev[t])
     overlap = [analysis.collision_overlap(b, footprint) for b in bev]
     return {
         "rgb": to_uint8_images(dec.rgb[0, :, 0].numpy()), "bev": bev,
-        "poses": [analysis.lane_pose(b, res, ego_row) for b in bev],
         "overlap": overlap, "collided": [o >= analysis.COLLISION_OVERLAP for o in overlap],
         "actions": rollout.actions[0].numpy(),
     }
@@ -144,6 +143,11 @@ def _clip(im: dict, push_steps: int) -> np.ndarray:
                      for k in range(len(im["rgb"]))])
 
 
+def _native(im: dict) -> int:
+    """The sensor's own height in pixels of a clip's tiles (the larger of camera and BEV)."""
+    return max(im["rgb"].shape[1], im["bev"].shape[1])
+
+
 def counterfactuals(ctx) -> tuple[dict, dict]:
     from wmgen.eval.agents import ModelAgent
     from wmgen.report import core, plots
@@ -170,20 +174,19 @@ def counterfactuals(ctx) -> tuple[dict, dict]:
         "recover_lateral_m": lat_limit, "recover_heading_deg": RECOVER_HEADING_DEG,
         "collision_overlap": analysis.COLLISION_OVERLAP, "push_effect_min": PUSH_EFFECT_MIN})
     agent = ModelAgent(cfg.checkpoint)
+    res, ego_row = ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row
     seen, rows, videos, curves, imagined = set(), [], [], {}, []
     for v in ctx.train_views:
         if v.ep.scenario in seen or v.ep.seed is None:
             continue  # one drive per scenario
         seen.add(v.ep.scenario)
-        t = cfg.warmup - 1
-        start_pose = analysis.lane_pose(v.ep.bev[t], ctx.sensors.bev.resolution, ctx.sensors.bev.ego_row)
-        lane = analysis.start_lane(start_pose)  # every push starts at frame t: one start lane for all
+        t = cfg.warmup - 1  # every push starts after real frame t: one start lane for all
         hold = None
         for push in PUSHES:  # "hold" first: the other pushes are compared with it
             im = _imagine(ctx, v, t, push)
             hold = hold or im
             imagined.append((f"{v.name} / {push}", v, t, im))
-            poses = [analysis.offset_from_start_lane(p, lane) for p in im["poses"]]
+            start_pose, lane, poses = analysis.offsets_from_push_lane(v.ep.bev[t], im["bev"], res, ego_row)
             rec = analysis.recovery_in_imagination(poses, im["collided"],
                                                    core.PUSH_STEPS[push] if push in STEERING else None,
                                                    lat_limit, RECOVER_HEADING_DEG)
@@ -201,9 +204,9 @@ def counterfactuals(ctx) -> tuple[dict, dict]:
             rows.append(row)
             sec["safety"] += _safety_failures(v.name, push, real, cfg.warmup)
             curves[f"{v.ep.scenario} {push}"] = np.array([np.nan if x is None else x for x in row["lateral_m"]])
-            videos.append({"uri": core.webm_data_uri(_clip(im, core.PUSH_STEPS[push])),
-                           "caption": f"{v.name}: imagined, push {push} (red frame: push active or collision "
-                                      "predicted); decoded camera | decoded BEV"})
+            videos.append(core.clip_item(_clip(im, core.PUSH_STEPS[push]), _native(im),
+                                         f"{v.name}: imagined, push {push} (red frame: push active or collision "
+                                         "predicted); decoded camera | decoded BEV"))
             ignored = push != "hold" and rec["bev_changed"] < PUSH_EFFECT_MIN
             if ignored:
                 # nothing moved, so "recovered" would only mean "never left the lane in imagination"

@@ -244,11 +244,12 @@ def fidelity(ctx) -> tuple[dict, dict]:
                                                                           ("left the road", "off_road_step"))
                   if w[key] is not None]
         crash = f"; in the simulator the ego {' and '.join(events)} (red frame)" if events else ""
-        videos.append({"uri": core.webm_data_uri(fork_clip(frames[i]["imagined"], frames[i]["sim"])),
-                       "caption": f"{w['scenario']} s{w['seed']} frame {w['t0']}, plan {w['plan']}: model mIoU "
-                                  f"{w['miou']['model']:.2f} at {last} s{crash}. Imagined camera | simulated camera | "
-                                  "imagined BEV | simulated BEV; frame 0 is the last real frame (for the model, "
-                                  "its posterior reconstruction)"})
+        im, sim = frames[i]["imagined"], frames[i]["sim"]
+        videos.append(core.clip_item(
+            fork_clip(im, sim), max(im.rgb.shape[2], im.bev.shape[1]),
+            f"{w['scenario']} s{w['seed']} frame {w['t0']}, plan {w['plan']}: model mIoU {w['miou']['model']:.2f} "
+            f"at {last} s{crash}. Imagined camera | simulated camera | imagined BEV | simulated BEV; frame 0 is the "
+            "last real frame (for the model, its posterior reconstruction)"))
     plot = {"uri": horizon_plot(rows), "caption": "vehicle IoU, mIoU and PSNR per horizon: model against the "
                                                   "frozen and ego-warp baselines"}
     sec["wall_s"] = _r(time.perf_counter() - t0, 1)

@@ -75,7 +75,10 @@ def _figures(items: list[dict], kind: str = "img") -> str:
     out = []
     for it in items:
         if kind == "video":
-            body = (f'<video controls loop muted playsinline preload="auto">'
+            # shown at its frame size, which media.clip_tile makes at least twice the sensor's (data-native)
+            size = (f' width="{it["width"]}" height="{it["height"]}" data-native="{it["native"]}"'
+                    if "width" in it else "")
+            body = (f'<video controls loop muted playsinline preload="auto"{size}>'
                     f'<source src="{it["uri"]}" type="video/webm"></video>')
         else:
             body = f'<img src="{it["uri"]}" alt="{esc(it["caption"])}">'

@@ -7,6 +7,7 @@ import re
 import time
 
 from wmgen.report.html import _table, esc
+from wmgen.report.sections import closed_loop_n, plural
 
 
 def reconstruction(sec: dict, page) -> str:
@@ -61,13 +62,14 @@ def counterfactuals(sec: dict, page) -> str:
         q = f"{p}.rows.{i}"
         # hold and brake do not steer the car away: there is no recovery to read, not a "recovered"
         pushed = r["imagined"]["pushed"]
+        none = "no push" if r["push"] == "hold" else "no steering push"
         rows.append([esc(r["drive"]), esc(r["push"]), page.num(f"{q}.imagined.bev_changed", 1, 100.0, " %"),
                      esc(basis.get(r["imagined"]["basis"], r["imagined"]["basis"])),
-                     page.num(f"{q}.imagined.recovered") if pushed else "no push",
+                     page.num(f"{q}.imagined.recovered") if pushed else none,
                      page.num(f"{q}.imagined.steps_to_recover") if pushed else "–",
                      page.num(f"{q}.imagined.peak_lateral_m", 2),
                      page.num(f"{q}.imagined.predicted_collision_step"), page.num(f"{q}.imagined.lane_visible_steps"),
-                     page.num(f"{q}.real.recovered") if r["real"]["pushed"] else "no push",
+                     page.num(f"{q}.real.recovered") if r["real"]["pushed"] else none,
                      page.num(f"{q}.real.crashed"),
                      page.num(f"{q}.real.peak_deviation_m", 2) if r["real"]["pushed"] else "–",
                      esc(r["real"]["end"])])
@@ -173,13 +175,16 @@ def closed_loop(sec: dict, page) -> str:
             # a std over one seed group is no spread: such a cell gives its n instead of "± 0.0"
             cell = page.num(q + ".mean", d, s) + (f" ± {page.num(q + '.std', d, s)}" if n >= 2 else "")
             if n != a["seed_groups"] or n < 2:
-                cell += f' <span class="thr">(n = {page.num(q + ".n")})</span>'
+                n_text = closed_loop_n(a["summary"][row["key"]], row["key"], page.num(q + ".count"), page.num(q + ".n"))
+                cell += f' <span class="thr">({n_text})</span>'
             cells.append(cell)
         rows.append(cells)
     settings = "".join(f"<li>{esc(a['label'])}: {esc(a['setting'])}</li>" for a in sec["agents"])
-    n = "seed groups per column: " + "; ".join(
-        f"{esc(a['label'])} {page.num(f'{p}.agents.{i}.seed_groups')} "
-        f"({page.num(f'{p}.agents.{i}.drives_per_group')} drive(s) each)" for i, a in enumerate(sec["agents"]))
+    n = "per column: " + "; ".join(
+        f"{esc(a['label'])} {page.num(f'{p}.agents.{i}.drives')} {plural(a['drives'], 'drive', 'drives')} in "
+        f"{page.num(f'{p}.agents.{i}.seed_groups')} {plural(a['seed_groups'], 'seed group', 'seed groups')} "
+        f"({page.num(f'{p}.agents.{i}.drives_per_group')} per group)" for i, a in enumerate(sec["agents"])) + \
+        "; a cell over other drives or pushes states its own n"
     return f"<p>From {esc(sec['source'])}.</p>" + _table(head, rows, n=n) + f"<ul>{settings}</ul>"
 
 

@@ -109,6 +109,14 @@ def reconstruction(ctx) -> tuple[dict, dict]:
 # ----------------------------------------------------------------------------- surprise
 
 
+def surprising_frames(per_appearance: list[dict]) -> tuple[int, int]:
+    """(frames above the KL threshold, frames) of the training-appearance drives: the one count of
+    surprising frames that the section's text, its flag and the summary's headline all state
+    (held-out appearances are counted per appearance in the section's table)."""
+    train = [r for r in per_appearance if not r["heldout"]]
+    return int(sum(r["frames_above"] for r in train)), int(sum(r["frames"] for r in train))
+
+
 def surprise(ctx) -> tuple[dict, dict]:
     from wmgen.report import core, plots
     from wmgen.report.media import real_decoded_panel
@@ -138,11 +146,7 @@ def surprise(ctx) -> tuple[dict, dict]:
         {"appearance": a, "heldout": a in HELDOUT_APPEARANCES, "kl_mean": _r(np.mean(x)), "frames": len(x),
          "frames_above": int(sum(k > thr for k in x))} for a, x in apps.items()
     ]
-    # the one count of surprising frames (section text, flag and the summary's headline): frames of
-    # training-appearance drives above the threshold; held-out appearances are counted per appearance
-    train_rows = [r for r in sec["per_appearance"] if not r["heldout"]]
-    sec["frames_above"] = int(sum(r["frames_above"] for r in train_rows))
-    sec["frames_total"] = int(sum(r["frames"] for r in train_rows))
+    sec["frames_above"], sec["frames_total"] = surprising_frames(sec["per_appearance"])
     for row in sec["per_appearance"]:
         if row["heldout"] and row["kl_mean"] > thr:
             sec["flags"].append(f"held-out appearance {row['appearance']}: mean KL {row['kl_mean']:.2f} exceeds the "
@@ -176,10 +180,35 @@ CLOSED_LOOP_KEYS = ("driving_score", "route_completion", "crashed", "off_road", 
                     "peak_deviation_m", "mean_speed")
 
 
+# what a closed-loop metric is counted over, per summary key (singular, plural); others: drives
+CLOSED_LOOP_UNITS = {"recovery_rate": ("push", "pushes"), "peak_deviation_m": ("push", "pushes"),
+                     "time_to_recover_s": ("recovered push", "recovered pushes")}
+
+
+def plural(n: int, one: str, many: str) -> str:
+    return one if n == 1 else many
+
+
+def closed_loop_count(drives: list[dict], key: str) -> int:
+    """How many drives (pushes, for the push metrics) of a results file a summary key is over."""
+    if key in ("recovery_rate", "peak_deviation_m"):
+        return sum(len(d["pushes"]) for d in drives)
+    if key == "time_to_recover_s":
+        return sum(p.get("time_to_recover_s") is not None for d in drives for p in d["pushes"])
+    return sum(d.get(key) is not None for d in drives)
+
+
+def closed_loop_n(cell: dict, key: str, count: str | None = None, groups: str | None = None) -> str:
+    """The n of one closed-loop mean in words: 'n = 2 drives, 1 seed group'; ``count`` and
+    ``groups`` replace the two numbers' text (the page passes them tagged with their JSON path)."""
+    unit = CLOSED_LOOP_UNITS.get(key, ("drive", "drives"))
+    return (f"n = {cell['count'] if count is None else count} {plural(cell['count'], *unit)}, "
+            f"{cell['n'] if groups is None else groups} {plural(cell['n'], 'seed group', 'seed groups')}")
+
+
 def _over(agent: dict, key: str) -> str:
-    """What a closed-loop mean is over: '(n = 1 seed group of 2 drive(s))'."""
-    n = agent["summary"][key]["n"]
-    return f"(n = {n} seed group{'s' if n != 1 else ''} of {agent['drives_per_group']} drive(s))"
+    """What a closed-loop mean is over, for a sentence: '(n = 2 drives, 1 seed group)'."""
+    return f"({closed_loop_n(agent['summary'][key], key)})"
 
 
 def closed_loop(ctx) -> tuple[dict, dict]:
@@ -188,8 +217,8 @@ def closed_loop(ctx) -> tuple[dict, dict]:
 
     cfg = ctx.cfg
     method = ("Closed-loop metrics of `wmgen eval` (CARLA-style driving score = route completion × infraction "
-              "penalty, crash/off-road rates, recovery after steering pushes), mean ± std over n seed groups "
-              "(the mean alone where n = 1).")
+              "penalty, crash/off-road rates, recovery after steering pushes), mean ± std over the seed groups; "
+              "a mean over one seed group has no spread and shows its n (drives or pushes, seed groups) instead.")
     title = "Closed-loop metrics"
     results = [load_results(p) for p in cfg.results]
     source = "results files: " + ", ".join(str(p) for p in cfg.results) if results else ""
@@ -210,10 +239,13 @@ def closed_loop(ctx) -> tuple[dict, dict]:
     for r in results:
         c = r["config"]
         # n: seed groups behind the mean (results files written before aggregate() counted them: all groups)
-        summ = {key: {"mean": _r(s["mean"]), "std": _r(s["std"]), "n": int(s.get("n", c["seeds"]))}
+        # count: the drives (or pushes) behind the mean, over all its seed groups
+        summ = {key: {"mean": _r(s["mean"]), "std": _r(s["std"]), "n": int(s.get("n", c["seeds"])),
+                      "count": closed_loop_count(r["drives"], key)}
                 for key, s in r["summary"].items() if s.get("mean") is not None}
         agents.append({"label": label(r), "kind": r["agent"]["kind"], "summary": summ,
-                       "seed_groups": int(c["seeds"]), "drives_per_group": len(c["scenarios"]) * c["episodes"],
+                       "seed_groups": int(c["seeds"]), "drives": len(r["drives"]),
+                       "drives_per_group": len(c["scenarios"]) * c["episodes"],
                        "setting": f"{c['seeds']} seed group(s) × {', '.join(c['scenarios'])} × {c['episodes']} "
                                   f"drive(s) of {c['steps'] / 10:.0f} s, appearance {c['appearance']}, "
                                   f"pushes {c['disturb'] or 'none'}"})
@@ -293,7 +325,7 @@ def summarise(report: dict) -> dict:
     s = secs.get("surprise", {})
     if s.get("available"):
         head["kl_threshold"] = s["thresholds"]["kl_threshold"]
-        head["kl_frames_above"] = s["frames_above"]
+        head["kl_frames_above"] = surprising_frames(s["per_appearance"])[0]
     s = secs.get("counterfactuals", {})
     if s.get("available"):
         head["imagined_recoveries"] = s["imagined_recovered"]
