@@ -390,3 +390,52 @@ def test_shipped_posthoc_decoders_belong_to_the_shipped_world_model(name):
     if name == "stylegan":
         out = decoder.decode(torch.randn(1, 2, model.cfg.latent_dim, generator=torch.Generator().manual_seed(0)))
         assert out.rgb.shape == (1, 2, 1, 3, 64, 64) and out.bev_logits.shape == (1, 2, 5, 64, 64)
+
+
+@pytest.fixture(scope="module")
+def shipped_layout(tiny_checkpoint, tmp_path_factory):
+    """A world-model folder with a decoder folder beside it that records it (a shipped decoder)."""
+    from wmgen.model.world_model import WorldModel
+
+    root = tmp_path_factory.mktemp("shipped")
+    model = WorldModel.from_pretrained(tiny_checkpoint)
+    wm = model.save_pretrained(root / "wm", sensors=model.sensors)
+    folder = model.decoder.save_pretrained(root / "wm-stylegan", world_model=wm)
+    return wm, folder.resolve()
+
+
+def test_decode_renders_with_the_first_shipped_decoder_unless_told(shipped_layout, tiny_dataset, tmp_path, capsys):
+    wm, folder = shipped_layout
+    base = ["decode", "--checkpoint", wm, "--data", tiny_dataset, "--episodes", "0", "--frames", "3"]
+    rc, stdout, err = _run(capsys, *base, "--out", tmp_path / "a")
+    assert rc == 0, err
+    assert stdout.startswith(f"decoder: stylegan from {folder}; the first decoder shipped for this world model")
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert (summary["decoder"], summary["decoder_checkpoint"]) == ("stylegan", str(folder))
+    assert summary["decoder_choice"]["sha256"] and summary["config"]["decoder"] is None
+    # a decoder name alone: the first shipped folder of it
+    rc, stdout, err = _run(capsys, *base, "--decoder", "stylegan", "--out", tmp_path / "b", "--json")
+    assert rc == 0, err
+    assert json.loads(stdout)["decoder_checkpoint"] == str(folder)
+    # the joint decoder, asked for
+    rc, stdout, err = _run(capsys, *base, "--decoder", "joint", "--out", tmp_path / "c", "--json")
+    assert rc == 0, err
+    choice = json.loads(stdout)["decoder_choice"]
+    assert (choice["label"], choice["name"], choice["folder"]) == ("joint", "stylegan", None)
+    # a folder given: its decoder's name is read from it
+    rc, stdout, err = _run(capsys, *base, "--decoder-checkpoint", folder, "--out", tmp_path / "d", "--json")
+    assert rc == 0, err
+    assert json.loads(stdout)["decoder_choice"]["reason"] == "given (--decoder-checkpoint)"
+    rc, _, err = _run(capsys, *base, "--decoder", "joint", "--decoder-checkpoint", folder, "--out", tmp_path / "e")
+    assert rc == 2 and "drop --decoder-checkpoint" in err
+
+
+def test_decode_without_a_shipped_decoder_uses_the_joint_one(tiny_dataset, tiny_checkpoint, tmp_path, capsys):
+    from wmgen.studio.decode import DecodeConfig
+
+    assert DecodeConfig(out="o", scenario="highway").decoder is None  # the library's default, as the CLI's
+    rc, stdout, err = _run(capsys, "decode", "--checkpoint", tiny_checkpoint, "--data", tiny_dataset, "--episodes", "0",
+                           "--frames", "2", "--out", tmp_path / "o")
+    assert rc == 0, err
+    assert stdout.startswith("decoder: joint (stylegan, trained with the world model); no decoder is shipped")
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["decoder"] == "joint"

@@ -37,6 +37,11 @@ def test_tiny_demo_writes_everything_and_prints_the_table(tmp_path, capsys):
     assert [a["kind"] for a in report["sections"]["closed_loop"]["agents"]] == ["expert", "bc", "wm"]
     for path in (out / "report.html", out / "eval" / "wm.json", videos[0]):
         assert str(path) in printed  # the end says where everything went
+    # the tiny model has no shipped decoder: every stage renders with the joint one, and says so
+    demo = json.loads((out / "demo.json").read_text())
+    assert demo["decoder"]["label"] == "joint" and demo["decoder"]["folder"] is None
+    assert "decoder: joint (stylegan, trained with the world model); no decoder is shipped" in printed
+    assert report["decoder"] == "joint" and json.loads((out / "decode" / "summary.json").read_text())["decoder"] == "joint"
     # CPU time, not wall time: the budget must hold on a shared CI machine too (wall ~70 s on 2
     # free cores; under heavy contention it stretches while the CPU time stays ~40 s)
     assert cpu < 150, f"tiny demo used {cpu:.0f} s of CPU ({wall:.0f} s wall)"

@@ -319,7 +319,14 @@ def test_the_small_bev_preset_is_the_shipped_grid_models_config():
     if not path.is_file():
         pytest.skip(f"{path} is not in this checkout")
     saved = json.loads(path.read_text())
-    assert model_preset("small-bev", SensorConfig.from_dict(saved["sensors"])) == WorldModelConfig.from_dict(saved["model"])
+    shipped = WorldModelConfig.from_dict(saved["model"])
+    # the shipped model predates the route-reading policy: checkpoints/README.md trains it with
+    # `--set grid.policy_route=false`
+    preset = model_preset("small-bev", SensorConfig.from_dict(saved["sensors"]))
+    assert preset.grid.policy_route and not shipped.grid.policy_route
+    from dataclasses import replace
+
+    assert replace(preset, grid=replace(preset.grid, policy_route=False)) == shipped
 
 
 def test_the_route_raster_moves_with_the_ego():

@@ -223,6 +223,29 @@ def test_an_earlier_report_is_kept_unless_overwrite(tiny_checkpoint, tmp_path, c
     assert main(inside) == 2 and "checkpoint folder" in capsys.readouterr().err
 
 
+def test_report_renders_with_the_first_shipped_decoder_unless_told(tiny_checkpoint, tmp_path, capsys):
+    """Without --decoder the report uses the decoder folder shipped beside the world model (and says
+    so on stdout, in report.json and on the page); --decoder joint asks for the jointly trained one."""
+    from wmgen.model.world_model import WorldModel
+
+    model = WorldModel.from_pretrained(tiny_checkpoint)
+    wm = model.save_pretrained(tmp_path / "wm", sensors=model.sensors)
+    folder = model.decoder.save_pretrained(tmp_path / "wm-stylegan", world_model=wm).resolve()
+    args = ["--scenarios", "highway", "--seeds", "1", "--steps", "12", "--warmup", "4", "--horizon", "4",
+            "--real-steps", "8", "--no-eval", "--no-fidelity", "--quiet"]
+    out = tmp_path / "out" / "r.html"
+    assert main(["report", "--checkpoint", str(wm), "--out", str(out), *args]) == 0
+    assert capsys.readouterr().out.startswith(f"decoder: stylegan from {folder}; the first decoder shipped")
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["decoder"] == "stylegan" and report["decoder_choice"]["folder"] == str(folder)
+    assert report["sections"]["provenance"]["decoder"]["folder"] == str(folder)
+    assert f"decoder stylegan ({folder})" in out.read_text()
+    assert main(["report", "--checkpoint", str(wm), "--out", str(out), *args, "--decoder", "joint", "--overwrite"]) == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["decoder"] == "joint" and report["decoder_choice"]["folder"] is None
+    assert "decoder: joint" in capsys.readouterr().out
+
+
 def test_fidelity_options_are_checked_before_the_report_runs(tiny_checkpoint, tmp_path, capsys):
     args = ["report", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r.html")]
     assert main([*args, "--fidelity-plans", "replay,nope"]) == 2
@@ -325,6 +348,8 @@ def test_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
     assert f"--results {missing}: file not found" in capsys.readouterr().err
     assert main(["report", "--checkpoint", str(tmp_path), "--out", str(tmp_path / "r.html")]) == 2
     assert "not a wmgen checkpoint" in capsys.readouterr().err
+    assert main(["report", "--out", str(tmp_path / "r.html")]) == 2  # no checkpoint and no bundle
+    assert "give --checkpoint RUN (or --bundle FILE" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------- decoded-BEV readings

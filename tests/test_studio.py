@@ -260,6 +260,15 @@ def test_sensor_mismatch_is_named(tiny_dataset):
     check_sensors(ep, ep.sensors)
     with pytest.raises(WmgenError, match=r"width=32 vs 64.*--preset"):
         check_sensors(ep, SENSOR_PRESETS["small"].to_dict())
+    # a checkpoint written before the range scan existed records no "range": it reads the
+    # cameras and the BEV, so drives that also carry a scan fit it
+    assert ep.sensors.get("range") is not None
+    no_scan = {k: v for k, v in ep.sensors.items() if k != "range"}
+    check_sensors(ep, no_scan)
+    # a model that reads a scan refuses drives with another one
+    other = {**ep.sensors, "range": {**ep.sensors["range"], "beams": ep.sensors["range"]["beams"] * 2}}
+    with pytest.raises(WmgenError, match="range scan"):
+        check_sensors(ep, other)
 
 
 def test_warm_up_and_imagine(tiny_dataset, tiny_checkpoint):

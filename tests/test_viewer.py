@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import signal
@@ -371,3 +372,251 @@ def test_truth_readout():
     frame = TruthFrame(np.zeros((1, 4, 4, 3), np.uint8), road, road * 0, crashed=True, on_road=True)
     assert "no vehicle" in readout(same, frame) and "CRASH" in readout(same, frame)
     assert "vehicle IoU 0.00" in readout(other, frame)
+
+
+# ----------------------------------------------------------------------------- decoder menu
+
+
+@pytest.fixture(scope="module")
+def decoder_folders(model_meta, tmp_path_factory):
+    """(world-model folder, a decoder folder beside it trained for it = shipped, one elsewhere
+    = given): random StyleGAN decoders, so that each draws differently."""
+    from wmgen.decoders.registry import build_decoder
+
+    model, meta = model_meta
+    root = tmp_path_factory.mktemp("menu")
+    wm = model.save_pretrained(root / "wm", sensors=meta["sensors"])
+
+    def folder(seed: int, path: Path) -> Path:
+        torch.manual_seed(seed)
+        dec = build_decoder("stylegan", model.decoder.spec, model.cfg.decoder_config).eval()
+        return dec.save_pretrained(path, world_model=wm)
+
+    return (
+        wm,
+        folder(1, root / "wm-stylegan"),
+        folder(2, tmp_path_factory.mktemp("given") / "my-dec"),
+    )
+
+
+def test_decoder_menu_lists_joint_shipped_and_given(decoder_folders):
+    from wmgen.viewer.decoder_menu import JOINT_LABEL
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    wm, shipped, given = decoder_folders
+    app = ViewerServer(ViewConfig(checkpoint=str(wm), decoder_checkpoints=(str(given),), port=0))
+    labels = [c.label for c in app.menu]
+    assert len(labels) == 3 and labels[2] == JOINT_LABEL
+    assert labels[0] == f"stylegan · {given.resolve()}"  # labelled by name and folder
+    assert labels[1] == f"stylegan · {shipped.resolve()}"
+    assert app.default_decoder == labels[0]  # the given one is shown first
+    assert [c.title for c in app.menu] == ["stylegan my-dec", "wm-stylegan", "joint"]
+    assert app.decoders[JOINT_LABEL] is app.model.decoder
+    # no folder given: the shipped one first; --decoder joint: the joint one
+    assert ViewerServer(ViewConfig(checkpoint=str(wm), port=0)).default_decoder == labels[1]
+    joint = ViewerServer(ViewConfig(checkpoint=str(wm), decoder="joint", port=0))
+    assert joint.default_decoder == JOINT_LABEL
+    alone = ViewerServer(ViewConfig(checkpoint=str(wm), shipped_decoders=False, port=0))
+    assert [c.label for c in alone.menu] == [JOINT_LABEL] == [alone.default_decoder]
+    # a folder given twice (or given and shipped) is listed once
+    twice = ViewerServer(
+        ViewConfig(checkpoint=str(wm), decoder_checkpoints=(str(shipped), str(shipped)), port=0)
+    )
+    assert [c.label for c in twice.menu] == labels[1:]
+
+
+def test_cli_decoder_checkpoint_repeats_and_adds(decoder_folders, monkeypatch):
+    from wmgen.viewer import server
+
+    wm, shipped, given = decoder_folders
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def capture(cfg):
+        seen.append(cfg)
+        raise Stop
+
+    monkeypatch.setattr(server, "ViewerServer", capture)
+    with pytest.raises(Stop):
+        main(
+            [
+                "view",
+                "--checkpoint",
+                str(wm),
+                "--decoder-checkpoint",
+                str(given),
+                "--decoder-checkpoint",
+                str(shipped),
+            ]
+        )
+    assert seen[0].decoder_checkpoints == (str(given), str(shipped))
+    assert seen[0].decoder is None and seen[0].shipped_decoders
+
+
+def test_two_decoders_on_one_timeline(model_meta, decoder_folders, tiny_dataset):
+    """A/B: the same step through two decoders, each timed; asking for B leaves A chosen."""
+    from wmgen.decoders.base import Decoder
+
+    model, meta = model_meta
+    other = Decoder.from_pretrained(decoder_folders[2])
+    s = ViewerSession(model, {"A": model.decoder, "B": other}, meta["sensors"], titles={"B": "b"})
+    s.start_recorded(tiny_dataset, 0)
+    s.step()
+    a, b = s.frame(decoder="A"), s.frame(decoder="B")
+    assert s.state.decoder == "A" and not np.array_equal(a["decoded_rgb"], b["decoded_rgb"])
+    assert np.array_equal(a["real_rgb"], b["real_rgb"])
+    assert s.ms_per_frame("A") > 0 and s.ms_per_frame("B") > 0
+    assert s.titles == {"A": "A", "B": "b"}
+    with pytest.raises(ValueError, match="unknown decoder"):
+        s.decoded(decoder="C")
+
+
+def test_tile_titles_are_never_cut():
+    import cv2
+    from wmgen.viewer.frames import TITLE_SCALE, tile_row, wrap_title
+
+    title = "stylegan · checkpoints/a-rather-long-decoder-folder-name/step_000123"
+    lines = wrap_title(title, 160)
+    assert len(lines) > 1 and "".join(lines).replace(" ", "") == title.replace("·", "-").replace(
+        " ", ""
+    )
+    for line in lines:
+        assert cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, TITLE_SCALE, 1)[0][0] <= 160 - 8
+    img = np.zeros((32, 32, 3), np.uint8)
+    row = tile_row(
+        img, [(img, ["decoded camera", title, "12 ms/frame"]), (img, "joint")], 160, "camera"
+    )
+    assert row.shape[1] == 3 * 160 + 2 * 4 and row.shape[0] > 160 + 3 * 16
+
+
+# ----------------------------------------------------------------------------- status, dream-meter
+
+
+def test_status_names_asked_applied_and_policy(session):
+    from wmgen.viewer.server import _deg, status_text
+
+    session.step(Command("manual", 15.0, 0.0, label="◀ left"))
+    text = status_text(session, playing=False)
+    assert "step 3 → 4: **asked** ◀ left (steering +15°, accel +0.00)" in text
+    assert "**applied** steering +15°, accel +0.00" in text
+    prev = session.state.steps[3].policy_action
+    assert f"**policy would** steering {_deg(prev[0])}, accel {prev[1]:+.2f}" in text
+    assert _deg(-0.004) == "0°" and _deg(1 / 3) == "+15°" and _deg(-1 / 3) == "-15°"
+    session.scrub(2)  # a warm-up step: the drive's own action led into it
+    assert "**asked** — (warm-up: the recorded drive)" in status_text(session, playing=False)
+
+
+def test_observe_follows_the_recording_and_the_meter_reads_kl_then_prior_std(session):
+    from wmgen.viewer.server import dream_meter
+
+    st, ep = session.state, session.state.episode
+    session.step()  # imagine one step, then observe from there
+    for _ in range(3):
+        before = session.current
+        rec = session.step(Command("observe"))
+        assert (rec.kind, rec.source) == ("observed", "observe")
+        np.testing.assert_array_equal(before.applied, ep.applied_action[before.t])
+        np.testing.assert_allclose(rec.pose, ep.ego_pose[rec.t])
+        assert rec.speed == pytest.approx(float(ep.speed[rec.t])) and np.isfinite(rec.kl)
+    text, value, colour = dream_meter(rec, "observe", ep.frames)
+    assert "KL(q‖p)" in text and "per state dim" in text and "mode **observe**" in text
+    assert 0.0 <= value <= 100.0 and colour in ("green", "yellow", "red")
+    while session.can_observe():
+        session.step(Command("observe"))
+    assert session.current.t == ep.frames - 1
+    with pytest.raises(WmgenError, match="nothing to observe"):
+        session.step(Command("observe"))
+    past = session.step()  # imagined past the recording: no KL, the prior's spread instead
+    text, value, _ = dream_meter(past, "imagine", ep.frames)
+    assert (
+        np.isnan(past.kl)
+        and "prior std" in text
+        and value == pytest.approx(100 * min(1.0, past.prior_std))
+    )
+    assert [r.kind for r in st.steps].count("observed") == ep.frames - 5
+
+
+# ----------------------------------------------------------------------------- 3D scene, exports
+
+
+class _Handle:
+    """A scene node handle that records which of its properties were set."""
+
+    def __init__(self) -> None:
+        object.__setattr__(self, "sets", [])
+        object.__setattr__(self, "values", {})
+
+    def __setattr__(self, name, value) -> None:
+        self.sets.append(name)
+        self.values[name] = value
+
+
+class _Scene:
+    """A viser scene stand-in: every add_* records its node's name and returns a _Handle."""
+
+    def __init__(self) -> None:
+        self.added: list[str] = []
+        self.handles: dict[str, _Handle] = {}
+
+    def __getattr__(self, attr):
+        if not attr.startswith("add_"):
+            raise AttributeError(attr)
+
+        def add(name, *args, **kwargs):
+            self.added.append(name)
+            self.handles[name] = _Handle()
+            return self.handles[name]
+
+        return add
+
+
+def test_scene_sends_only_what_changed(session):
+    from wmgen.viewer.server import SceneView, _bev_config
+
+    scene = _Scene()
+    view = SceneView(scene, _bev_config(session.sensors, session.state.episode.bev.shape[1]))
+    assert scene.added == ["/grid", "/ego", "/world"]
+    bev = session.frame()["decoded_bev"]
+    view.update(session, bev)
+    assert scene.added[3:] == ["/bev", "/world/recorded", "/world/imagined"]
+    h = scene.handles
+    for name in h:
+        h[name].sets.clear()
+    session.scrub(1)  # a scrub: the texture and one transform, the paths stay
+    view.update(session, bev)
+    assert len(scene.added) == 6 and h["/world/imagined"].sets == [] == h["/world/recorded"].sets
+    assert h["/bev"].sets == ["image"] and h["/world"].sets == ["wxyz", "position"]
+    session.scrub(3)
+    session.step()  # a new step: the timeline's path too
+    view.update(session, bev)
+    assert h["/world/imagined"].sets == ["points"] and h["/world/recorded"].sets == []
+    view.show(False)
+    assert all(h[n].sets[-1] == "visible" for n in ("/grid", "/ego", "/world", "/bev"))
+    # the world node's transform puts the cursor's pose at the origin, heading along +x
+    x, y, yaw = session.current.pose
+    w, _, _, z = h["/world"].values["wxyz"]
+    angle = 2 * math.atan2(z, w)  # a rotation about z
+    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    t = np.asarray(h["/world"].values["position"])[:2]
+    ahead = np.array([x + 2 * math.cos(yaw), y + 2 * math.sin(yaw)])  # 2 m ahead of the ego
+    np.testing.assert_allclose(rot @ [x, y] + t, [0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(rot @ ahead + t, [2.0, 0.0], atol=1e-6)
+
+
+def test_exports_default_to_a_folder_git_ignores(session, tmp_path, monkeypatch):
+    from wmgen.viewer.export import export_timeline
+    from wmgen.viewer.server import ViewConfig
+
+    default = ViewConfig().export_dir
+    assert Path(default).parts[0] == "out"
+    repo = Path(__file__).resolve().parents[1]
+    if shutil.which("git") and (repo / ".git").exists():
+        ignored = subprocess.run(
+            ["git", "check-ignore", "-q", f"{default}/x.webm"], cwd=repo, check=False
+        )
+        assert ignored.returncode == 0, f"{default} is not covered by .gitignore"
+    monkeypatch.chdir(tmp_path)
+    path = export_timeline(session, default, ".webm")
+    assert path.parent == (tmp_path / default).resolve() and path.stat().st_size > 0

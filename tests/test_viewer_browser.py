@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import time
+from pathlib import Path
 
 import pytest
 
@@ -126,6 +128,10 @@ def test_viewer_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
         assert _digest(one, camera_after) != digest_before
         (first,) = app.apps.values()
         assert abs(first.session.state.steps[3].applied[0] - 15 / 45) < 1e-6  # the left tap
+        # the status names what was asked and what was applied for the step just made
+        text = one.inner_text("body")
+        assert "step 3 → 4: asked ◀ left (steering +15°, accel +0.00)" in text, text[:600]
+        assert "applied steering +15°, accel +0.00" in text and "policy would steering" in text
 
         # a second tab gets its own episode: stepping there leaves the first alone
         two = browser.new_page(viewport={"width": 900, "height": 800})
@@ -143,8 +149,8 @@ def test_viewer_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
         lengths = sorted(len(a.session.state.steps) for a in app.apps.values())
         assert lengths == [5, 6]
 
-        # export from the page: the GUI names the file it wrote
-        one.get_by_text("Export", exact=True).dispatch_event("click")  # open the folder
+        # export from the page (the Export folder is open from the start): the GUI names the file
+        assert one.get_by_role("button", name=".webm", exact=True).is_visible()
         _press(one, ".webm")
         one.wait_for_function(
             "() => document.body.innerText.includes('wrote')"
@@ -219,7 +225,7 @@ def test_truth_toggle_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
 
         # a fresh drive: the simulator's frames and the IoU readout
         client.gui_source.value = "fresh"
-        page.get_by_text("Episode", exact=True).dispatch_event("click")  # open the folder
+        assert page.get_by_role("button", name="start episode").is_visible()  # open from the start
         _press(page, "start episode")
         page.wait_for_function(
             "() => document.body.innerText.includes('fresh:highway')"
@@ -274,3 +280,123 @@ def test_token_url_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
         other = browser.new_context().new_page()  # no cookie: a page without the token
         response = other.goto(url.partition("?")[0])
         assert response.status == 403 and "token" in other.inner_text("body")
+
+
+@pytest.fixture(scope="module")
+def given_decoder(tiny_checkpoint, tmp_path_factory):
+    """A decoder folder for the tiny world model (random StyleGAN weights: it draws differently
+    from the joint decoder)."""
+    import torch
+    from wmgen.decoders.registry import build_decoder
+
+    from wmgen.model.pretrained import load_world_model
+
+    model, _ = load_world_model(tiny_checkpoint)
+    torch.manual_seed(3)
+    dec = build_decoder("stylegan", model.decoder.spec, model.cfg.decoder_config).eval()
+    return dec.save_pretrained(tmp_path_factory.mktemp("ab") / "ab-dec", world_model=tiny_checkpoint)
+
+
+def _tile_difference(page, src: str, a: int, b: int, tiles: int) -> float:
+    """Mean absolute difference of tiles ``a`` and ``b`` (of ``tiles`` side by side, 4 px apart)
+    of an image below their titles, read back from a canvas in the page."""
+    return page.evaluate(
+        """async ([src, a, b, tiles]) => {
+             const img = new Image(); img.src = src; await img.decode();
+             const c = document.createElement('canvas'); c.width = img.naturalWidth;
+             c.height = img.naturalHeight; const g = c.getContext('2d'); g.drawImage(img, 0, 0);
+             const w = Math.floor((c.width - 4 * (tiles - 1)) / tiles), top = Math.floor(c.height / 2);
+             const da = g.getImageData(a * (w + 4), top, w, c.height - top).data;
+             const db = g.getImageData(b * (w + 4), top, w, c.height - top).data;
+             let s = 0; for (let i = 0; i < da.length; i += 4) s += Math.abs(da[i] - db[i]);
+             return s / (da.length / 4); }""",
+        [src, a, b, tiles],
+    )
+
+
+def test_decoders_ab_and_dream_meter_in_chromium(tiny_checkpoint, tiny_dataset, given_decoder, tmp_path):
+    """The dropdown lists the given and the joint decoder and shows the given one; A/B draws both
+    side by side; observe / imagine switch what a step does and the dream-meter reads the KL;
+    clicks that pile up are drawn once."""
+    sync_playwright = _playwright()
+    from wmgen.viewer.decoder_menu import JOINT_LABEL
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    app = ViewerServer(
+        ViewConfig(
+            checkpoint=str(tiny_checkpoint),
+            data=str(tiny_dataset),
+            decoder_checkpoints=(str(given_decoder),),
+            port=0,
+            export_dir=str(tmp_path / "exports"),
+        )
+    )
+    given = f"stylegan · {Path(given_decoder).resolve()}"
+    with _in_chromium(sync_playwright, app) as (url, browser):
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.set_default_timeout(TIMEOUT_MS)
+        page.goto(url + PAGE_QUERY)
+        _wait_step(page, 3)
+        (client,) = app.apps.values()
+        assert client.gui_decoder.options == (given, JOINT_LABEL)
+        assert page.get_by_label("decoder", exact=True).input_value() == given  # shown first
+        assert f"shown: {given} (" in page.inner_text("body")
+
+        # A/B: a third tile in the camera and BEV images, the two decoders' pictures differ
+        page.wait_for_function(
+            "() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 2"
+        )
+        two_tiles = _camera_width(page)
+        assert client.gui_decoder_b.value == JOINT_LABEL
+        page.get_by_label("A/B: two decoders").dispatch_event("click")
+        page.wait_for_function(
+            "w => [...document.images].filter(i => i.src.startsWith('blob:'))[0]"
+            ".naturalWidth > 1.4 * w",
+            arg=two_tiles,
+        )
+        page.wait_for_function("() => document.body.innerText.split('ms/frame').length > 2")
+        text = page.inner_text("body")
+        assert f"shown: {given} (" in text and f"· {JOINT_LABEL} (" in text
+        camera, bev = _frames(page)[:2]
+        assert _tile_difference(page, camera, 1, 2, 3) > 1.0
+        assert _tile_difference(page, bev, 1, 2, 3) > 1.0
+        assert client.shown_decoders() == [given, JOINT_LABEL]
+
+        # observe: a step follows the recording, the meter reads the KL; imagine: the prior again
+        _press(page, "observe")
+        page.wait_for_function("() => document.body.innerText.includes('mode observe')")
+        _press(page, "step")
+        _wait_step(page, 4)
+        page.wait_for_function(
+            "() => document.body.innerText.includes('observed (posterior on the real frame)')"
+        )
+        text = page.inner_text("body")
+        assert "dream-meter · KL(q‖p)" in text and "per state dim" in text
+        assert client.session.current.kind == "observed"
+        _press(page, "imagine")
+        page.wait_for_function("() => document.body.innerText.includes('mode imagine')")
+        _press(page, "step")
+        _wait_step(page, 5)
+        page.wait_for_function("() => document.body.innerText.includes('imagined (prior)')")
+        assert client.session.current.kind == "imagined"
+
+        # five clicks while the model is slow (each step 0.3 s, a click every 0.12 s: far enough
+        # apart for the page to send each): five steps, drawn fewer times (a newer step
+        # supersedes a pending frame, nothing queues up)
+        step = client.session.step
+
+        def slow_step(*args, **kwargs):
+            time.sleep(0.3)
+            return step(*args, **kwargs)
+
+        client.session.step = slow_step
+        sent = client.frames_sent
+        page.evaluate(
+            """async () => { const b = [...document.querySelectorAll('button')]
+                 .find(b => b.textContent.trim() === 'step');
+               for (let k = 0; k < 5; k++) { b.click(); await new Promise(r => setTimeout(r, 120)); } }"""
+        )
+        _wait_step(page, 10)
+        assert len(client.session.state.steps) == 11
+        assert client.frames_sent - sent < 5
+        page.screenshot(path=str(tmp_path / "ab.png"))

@@ -282,10 +282,9 @@ def test_export_name_from_a_raw_client_stays_inside(make_server, tmp_path):
     assert {k: v for k, v in after.items() if not k.startswith("exports/")} == before
     new = sorted(set(after) - set(before))
     # viser keeps the last value a client sent, so some of the clicks above export too, but
-    # only as .webm under the server's own name
-    assert new and all(
-        re.fullmatch(r"exports/highway-recorded-drive0-\d{8}-\d{6}(-\d+)?\.webm", n) for n in new
-    ), new
+    # only as .webm under the server's own name (each with its episode bundle beside it)
+    name = r"exports/highway-recorded-drive0-\d{8}-\d{6}(-\d+)?\.webm(\.bundle\.json)?"
+    assert new and all(re.fullmatch(name, n) for n in new), new
 
 
 # ----------------------------------------------------------------------------- Origin / Host

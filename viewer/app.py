@@ -14,19 +14,26 @@ world model with its decoders. Flow:
    manual (steering°, acceleration) or a push (steering held, the policy's
    acceleration). ``queue_push`` schedules the paper's disturbance — 3 steps at ±30°
    — followed by policy steps, consumed by the next ``step()`` calls.
+   ``Command("observe")`` instead follows the recording: the drive's applied action
+   a_t and the posterior mean of q(s_{t+1} | o_{t+1}, H_t, a_t) on the real frame t+1
+   (``can_observe``: while the episode has one); the step is ``kind="observed"`` and sits
+   at the recorded pose.
 3. ``scrub(i)`` moves the cursor back; stepping from there (or ``branch()``) cuts the
    timeline after the cursor. The cut future is kept in ``state.branches`` (newest
    last, at most ``MAX_BRANCHES``) and ``restore_branch(k)`` swaps it back in.
 4. ``reset()`` returns to the end of the warm-up of the same episode.
 
-Shown per step (``StepRecord``): the policy's suggestion next to the applied action,
+Shown per step (``StepRecord``): the command that produced it, the policy's suggestion
+next to the applied action,
 the prior's uncertainty (mean std of p over the state), and KL(q ‖ p) whenever the
 recorded episode has a real frame at that time (for imagined steps: the posterior of
 the real frame given the imagined history), the ego pose (real: recorded; imagined:
 ``frames.bicycle_step`` of the applied action) and the speed.
 
 Frames: camera RGB (NCAM, H, W, 3) uint8 and BEV class ids (Hb, Wb), decoded from
-z_t = [s_t, H_{t-1}] by the chosen decoder and cached per (decoder, steps, index).
+z_t = [s_t, H_{t-1}] by the chosen decoder (or any other, ``decoded(i, decoder=...)``, as
+the viewer's A/B mode does) and cached per (decoder, steps, index); ``ms_per_frame(name)``
+is the median wall time of that decoder's recent decodes.
 
 Truth (fresh episodes only): ``truth(i)`` is what the simulator does under the same applied
 actions — a fork of the drive's world at the last real step, stepped with the applied
@@ -40,6 +47,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,17 +73,24 @@ TAPS = {  # on-screen buttons: one imagined step of this (steering°, accelerati
 }
 
 
+COMMAND_KINDS = ("policy", "manual", "push", "observe")
+DECODE_TIMES = 32  # decode wall times kept per decoder for ``ms_per_frame``
+
+
 @dataclass(frozen=True)
 class Command:
     """What drives one imagined step. kind: "policy" | "manual" | "push"."""
 
-    kind: str = "policy"
+    kind: str = "policy"  # or "observe": the recorded action and the posterior on the real frame
     steer_deg: float = 0.0  # manual/push: front-wheel angle, + = left, within ±45°
     accel: float = 0.0  # manual: acceleration action in [-1, 1] (×5 m/s²)
+    label: str = field(default="", compare=False)  # what the person pressed, for the status line
 
     def __post_init__(self) -> None:
-        if self.kind not in ("policy", "manual", "push"):
-            raise ValueError(f"command kind must be policy, manual or push, got {self.kind!r}")
+        if self.kind not in COMMAND_KINDS:
+            raise ValueError(
+                f"command kind must be one of {', '.join(COMMAND_KINDS)}, got {self.kind!r}"
+            )
         if not (math.isfinite(self.steer_deg) and abs(self.steer_deg) <= 45.0):
             raise ValueError(f"steering must be within ±45°, got {self.steer_deg}")
         if not (math.isfinite(self.accel) and abs(self.accel) <= 1.0):
@@ -86,7 +102,7 @@ class StepRecord:
     """One step of the timeline (time t of the episode)."""
 
     t: int
-    kind: str  # "real" (posterior warm-up) or "imagined" (prior)
+    kind: str  # "real" (posterior warm-up), "imagined" (prior) or "observed" (posterior after it)
     state: torch.Tensor  # s_t (1, S)
     history: torch.Tensor  # H_{t-1} (1, Hd)
     policy_action: np.ndarray  # π(s_t) (2,), the policy's suggestion at t
@@ -95,7 +111,8 @@ class StepRecord:
     pose: np.ndarray  # (x, y, yaw) world frame [m, rad]
     speed: float  # m/s
     applied: np.ndarray | None = None  # a_t that led to step t+1 (None at the timeline's end)
-    source: str = "posterior"  # what produced this step: posterior | policy | manual | push
+    source: str = "posterior"  # what produced this step: posterior | policy | manual | push | observe
+    command: Command | None = None  # the command that produced it (None: the warm-up)
     route: torch.Tensor | None = None  # route raster (1, 1, Hb, Wb) the grid policy read (policy_route)
     uid: int = field(default_factory=lambda: next(_UIDS))
 
@@ -119,6 +136,7 @@ class SessionState:
     decoder: str = "stylegan"
     diffusion_steps: int | None = None
     cache: dict = field(default_factory=dict)  # (decoder, steps, record uid) -> (rgb, bev)
+    decode_ms: dict = field(default_factory=dict)  # decoder -> deque of recent decode times [ms]
     truth: object | None = None  # viewer.truth.SimulatorTruth of a fresh episode, else None
 
 
@@ -126,7 +144,8 @@ class ViewerSession:
     """One client's episode; see the module docstring. ``decoders`` maps name -> Decoder."""
 
     def __init__(
-        self, model: WorldModel, decoders: dict, sensors: dict | None = None, warmup: int = 4
+        self, model: WorldModel, decoders: dict, sensors: dict | None = None, warmup: int = 4,
+        titles: dict | None = None,
     ) -> None:
         if model.cfg.mode == "bc":
             raise WmgenError(
@@ -139,6 +158,8 @@ class ViewerSession:
         if warmup < 1:
             raise ValueError(f"warmup must be >= 1 real frame, got {warmup}")
         self.model, self.decoders = model, dict(decoders)
+        # short decoder names for picture titles (exports); the dictionary key otherwise
+        self.titles = {name: (titles or {}).get(name, name) for name in self.decoders}
         self.sensors, self.warmup = sensors, warmup
         self.state = SessionState(decoder=next(iter(self.decoders)))
 
@@ -188,6 +209,7 @@ class ViewerSession:
         if st.truth is not None:
             st.truth.close()
         st.episode, st.obs, st.warmup, st.cache, st.truth = ep, obs, w, {}, None
+        st.decode_ms = {}
         st.branches, st.pending = [], []
         st.steps = [
             StepRecord(
@@ -228,10 +250,17 @@ class ViewerSession:
         recovery_steps: int = RECOVERY_STEPS,
     ) -> None:
         """Schedule a push (steering held at ``angle_deg``) then ``recovery_steps`` policy steps."""
-        Command("push", angle_deg)  # validates the angle
-        self._need_episode().pending = [Command("push", angle_deg)] * push_steps + [
-            Command("policy")
+        side = "left" if angle_deg >= 0 else "right"
+        push = Command("push", angle_deg, label=f"push {abs(angle_deg):.0f}° {side}")  # validates
+        self._need_episode().pending = [push] * push_steps + [
+            Command("policy", label="policy, after the push")
         ] * recovery_steps
+
+    def can_observe(self, i: int | None = None) -> bool:
+        """Whether a step from step ``i`` (default the cursor) can observe: the episode has a
+        real frame at the time after it."""
+        st = self._need_episode()
+        return st.steps[st.cursor if i is None else i].t + 1 < st.episode.frames
 
     @torch.no_grad()
     def step(self, command: Command | None = None) -> StepRecord:
@@ -240,6 +269,11 @@ class ViewerSession:
         if st.pending:
             command = st.pending.pop(0)
         command = command or Command("policy")
+        if command.kind == "observe" and not self.can_observe():  # before the timeline is cut
+            raise WmgenError(
+                f"nothing to observe at t = {self.current.t + 1}: the recording ends at "
+                f"t = {st.episode.frames - 1}; imagine from here"
+            )
         if st.cursor < len(st.steps) - 1:
             self.branch()
         if len(st.steps) >= MAX_STEPS:
@@ -247,6 +281,8 @@ class ViewerSession:
                 f"the timeline is full ({MAX_STEPS} steps): reset or scrub back and branch"
             )
         cur = st.steps[-1]
+        if command.kind == "observe":
+            return self._observe_step(cur, command)
         if command.kind == "policy":
             a = cur.policy_action
         elif command.kind == "push":
@@ -273,6 +309,34 @@ class ViewerSession:
             t=t, kind="imagined", state=s, history=h,
             policy_action=m.policy_action(s, h, torch.tensor([[speed]], dtype=torch.float32), route)[0].numpy().copy(),
             prior_std=float(prior.std.mean()), kl=kl, pose=pose, speed=speed, source=command.kind, route=route,
+            command=command,
+        )  # fmt: skip
+        st.steps.append(rec)
+        st.cursor = len(st.steps) - 1
+        return rec
+
+    def _observe_step(self, cur: StepRecord, command: Command) -> StepRecord:
+        """One step on the recording: a_t = the drive's applied action, s_{t+1} = the posterior
+        mean on the real frame t+1, the recorded pose and speed at t+1."""
+        st, m, ep = self.state, self.model, self.state.episode
+        t = cur.t + 1  # step() checked that the recording has frame t
+        a = np.clip(np.asarray(ep.applied_action[cur.t], np.float32), -1.0, 1.0)
+        cur.applied = a
+        at = torch.from_numpy(a)[None]  # (1, 2)
+        h = m.history_step(cur.history, cur.state, at)  # H_t
+        v = torch.tensor([[cur.speed]], dtype=torch.float32)
+        prior, h, _ = m.prior_step(h, at, v)  # p(s_{t+1} | H_t, a_t): what imagination would say
+        real = st.obs[:, t]
+        post = m.posterior_step(real, h, at)  # q(s_{t+1} | o_{t+1}, H_t, a_t)
+        route = getattr(real, "route", None) if cur.route is not None else None  # the grid's own
+        speed = float(ep.speed[t])
+        s = post.mean
+        rec = StepRecord(
+            t=t, kind="observed", state=s, history=h,
+            policy_action=m.policy_action(s, h, torch.tensor([[speed]], dtype=torch.float32), route)[0].numpy().copy(),
+            prior_std=float(prior.std.mean()), kl=float(gaussian_kl(post, prior)[0]),
+            pose=ep.ego_pose[t].astype(np.float64), speed=speed, source="observe", route=route,
+            command=command,
         )  # fmt: skip
         st.steps.append(rec)
         st.cursor = len(st.steps) - 1
@@ -334,17 +398,29 @@ class ViewerSession:
     # ------------------------------------------------------------------ frames
 
     def set_decoder(self, name: str, steps: int | None = None) -> None:
-        if name not in self.decoders:
-            raise ValueError(
-                f"unknown decoder {name!r}; this viewer has: {', '.join(self.decoders)}"
-            )
+        self._check_decoder(name)
         if steps is not None and steps < 1:
             raise ValueError(f"diffusion steps must be >= 1, got {steps}")
         self.state.decoder, self.state.diffusion_steps = name, steps
 
+    def _check_decoder(self, name: str) -> None:
+        if name not in self.decoders:
+            raise ValueError(
+                f"unknown decoder {name!r}; this viewer has: {', '.join(self.decoders)}"
+            )
+
+    def ms_per_frame(self, name: str | None = None) -> float | None:
+        """Median wall time [ms] of decoder ``name``'s (default the chosen one's) recent frames
+        (cache hits not counted); None before its first."""
+        times = self.state.decode_ms.get(self.state.decoder if name is None else name)
+        return float(np.median(times)) if times else None
+
     @torch.no_grad()
-    def decoded(self, i: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Decoded camera RGB (NCAM, H, W, 3) uint8 and BEV ids (Hb, Wb) uint8 of step ``i``.
+    def decoded(
+        self, i: int | None = None, decoder: str | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Decoded camera RGB (NCAM, H, W, 3) uint8 and BEV ids (Hb, Wb) uint8 of step ``i``, by
+        ``decoder`` (a key of ``decoders``; default the chosen one).
 
         A decoder that streams (``Decoder.streams``) renders the timeline step after step, each
         frame after the frames it drew before: its stream after each step is cached beside the
@@ -357,11 +433,13 @@ class ViewerSession:
 
         st = self._need_episode()
         i = st.cursor if i is None else i
-        decoder = self.decoders[st.decoder]
+        name = st.decoder if decoder is None else decoder
+        self._check_decoder(name)
+        decoder = self.decoders[name]
         steps = st.diffusion_steps if decoder.takes_steps else None
 
         def frame_key(j: int) -> tuple:  # a record's uid fixes every step before it, branches included
-            return (st.decoder, steps, st.steps[j].uid)
+            return (name, steps, st.steps[j].uid)
 
         def keep(k: tuple, value) -> None:  # at most 4 * MAX_STEPS entries, the oldest dropped first
             st.cache[k] = value
@@ -370,6 +448,7 @@ class ViewerSession:
 
         if frame_key(i) in st.cache:
             return st.cache[frame_key(i)]
+        started, drawn = time.perf_counter(), 1
         if decoder.streams:
             # the stream after step j is cached under (*frame_key(j), "stream"): go on from the latest
             # one before i, at most context_frames + 1 steps back
@@ -380,6 +459,7 @@ class ViewerSession:
             if stream is None:  # a fresh one continues from the episode's first real frame, if it takes one
                 ref = reference_frame(st.episode.rgb[0])[None] if decoder.uses_reference else None
                 stream = decoder.stream(steps=steps, reference=ref)  # ref (1, NCAM, 3, H, W)
+            drawn = i + 1 - first
             for j in range(first, i + 1):
                 stream = stream.fork()  # the cached state stays as it was
                 frame = _last_frame(stream.push(st.steps[j].latent))  # z_t (1, L)
@@ -390,6 +470,8 @@ class ViewerSession:
             k = decoder.context_frames + 1
             z = torch.stack([r.latent[0] for r in st.steps[max(0, i - k + 1) : i + 1]])[None]  # (1, k, L)
             keep(frame_key(i), _last_frame(_decode(decoder, z, steps, st.episode.rgb[0])))
+        ms = 1000 * (time.perf_counter() - started) / max(1, drawn)
+        st.decode_ms.setdefault(name, deque(maxlen=DECODE_TIMES)).append(ms)
         return st.cache[frame_key(i)]
 
     def real(self, i: int | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -400,16 +482,18 @@ class ViewerSession:
         ep = st.episode
         return (ep.rgb[t], ep.bev[t]) if t < ep.frames else (None, None)
 
-    def frame(self, i: int | None = None, truth: bool = False) -> dict:
-        """Pictures of step ``i`` (default the cursor): decoded_rgb, decoded_bev, real_rgb,
-        real_bev as (h, w, 3) uint8 (real ones None past the recording; cameras side by side,
-        the route blended into the real BEV). With ``truth`` also truth_rgb and truth_bev,
-        the simulator's (None for a recorded episode)."""
+    def frame(
+        self, i: int | None = None, truth: bool = False, decoder: str | None = None
+    ) -> dict:
+        """Pictures of step ``i`` (default the cursor): decoded_rgb, decoded_bev (by ``decoder``,
+        default the chosen one), real_rgb, real_bev as (h, w, 3) uint8 (real ones None past the
+        recording; cameras side by side, the route blended into the real BEV). With ``truth``
+        also truth_rgb and truth_bev, the simulator's (None for a recorded episode)."""
         from wmgen.studio.render import camera_strip
 
         st = self._need_episode()
         i = st.cursor if i is None else i
-        rgb, bev = self.decoded(i)
+        rgb, bev = self.decoded(i, decoder)
         real_rgb, real_bev = self.real(i)
         route = st.episode.route[st.steps[i].t] if st.steps[i].t < st.episode.frames else None
         out = {
@@ -448,7 +532,7 @@ class ViewerSession:
             route,
             policy_action=rec.policy_action,
             applied_action=rec.applied,
-            decoder_name=st.decoder,
+            decoder_name=self.titles[st.decoder],
             imagined=rec.kind == "imagined",
             caption=caption,
             size=size,
@@ -498,6 +582,7 @@ class ViewerSession:
         from wmgen.viewer.export import export_rrd
 
         return export_rrd(self, path, meta)
+
 
 
 def _copy_record(rec: StepRecord) -> StepRecord:

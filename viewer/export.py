@@ -18,6 +18,14 @@ From the browser (``export_timeline``) the server picks the name, never the clie
 ``[A-Za-z0-9_-]``, inside the export folder (checked after resolving), written under a hidden
 temporary name and published with a hard link, which fails rather than replace a file: a
 taken name gets ``-2``, ``-3``, ... before the suffix.
+
+Bundle: when ``meta`` names the world-model folder (``meta["checkpoint"]``), every export also
+gets an episode bundle beside it, ``<export file name>.bundle.json`` (``wmgen.studio.bundle``:
+checkpoint and decoder sha256, episode, warm-up, the action log and branch points), published
+the same way; ``wmgen decode --bundle`` and ``wmgen report --bundle`` render it again.
+``meta["decoders"]`` ({viewer label: decoder folder, None for the joint decoder}) names the
+decoder folders where the caller knows them; otherwise the folder is found among the world
+model's shipped decoders by its weights.
 """
 
 from __future__ import annotations
@@ -79,13 +87,20 @@ def export_timeline(
     session, folder: str | os.PathLike, suffix: str, meta: dict | None = None
 ) -> Path:
     """The viewer's export: the timeline as ``suffix`` (``.webm``, ``.mp4`` or ``.rrd``) in
-    ``folder`` under a name chosen here (``default_stem``), never over an existing file; returns
-    the resolved path. Nothing the client sends becomes part of a path."""
+    ``folder`` under a name chosen here (``default_stem``), never over an existing file, and its
+    bundle beside it when ``meta`` names the checkpoint (module docstring); returns the resolved
+    path of the export (``bundle_path`` gives the bundle's). Nothing the client sends becomes part
+    of a path."""
     suffix = _checked_suffix(suffix)
     session._need_episode()
     root = Path(folder).resolve()
     root.mkdir(parents=True, exist_ok=True)
     stem = default_stem(session)
+    bundle = None
+    if meta and meta.get("checkpoint"):  # built first: a bundle that cannot be made publishes nothing
+        from wmgen.studio.bundle import bundle_from_viewer
+
+        bundle = bundle_from_viewer(session, meta["checkpoint"], meta.get("decoders"))
     # a hidden, unique temporary name in the same folder, so that publishing it is one link
     tmp = root / f".{stem}.{uuid.uuid4().hex}.partial{suffix}"
     try:
@@ -93,7 +108,31 @@ def export_timeline(
             export_rrd(session, tmp, meta)
         else:
             export_video(session, tmp)
-        return _publish(tmp, root, stem, suffix)
+        path = _publish(tmp, root, stem, suffix)
+    finally:
+        tmp.unlink(missing_ok=True)
+    if bundle is not None:
+        _write_bundle(bundle, root, path.name)
+    return path
+
+
+def bundle_path(export: str | os.PathLike) -> Path:
+    """Where ``export_timeline`` puts the bundle of export ``export``: ``<its name>.bundle.json``."""
+    from wmgen.studio.bundle import BUNDLE_SUFFIX
+
+    export = Path(export)
+    return export.with_name(export.name + BUNDLE_SUFFIX)
+
+
+def _write_bundle(bundle, root: Path, name: str) -> Path:
+    """Publish ``bundle`` as ``<name>.bundle.json`` in ``root`` (numbered if taken, never replacing a file)."""
+    from wmgen.fileio import atomic_write_text
+    from wmgen.studio.bundle import BUNDLE_SUFFIX
+
+    tmp = root / f".{name}.{uuid.uuid4().hex}.partial{BUNDLE_SUFFIX}"
+    try:
+        atomic_write_text(tmp, bundle.to_json())
+        return _publish(tmp, root, name, BUNDLE_SUFFIX)
     finally:
         tmp.unlink(missing_ok=True)
 

@@ -16,6 +16,7 @@ road, y left, yaw counter-clockwise, see ``wmgen.sim.config``).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -64,6 +65,96 @@ def upscale_nearest(img: np.ndarray, factor: int) -> np.ndarray:
     return np.ascontiguousarray(np.repeat(np.repeat(img, factor, axis=0), factor, axis=1))
 
 
+TITLE_SCALE = 0.45  # cv2 font scale of tile titles (studio.render's label size)
+TITLE_LINE = 16  # px per title line
+TITLE_BACKGROUND = (24, 24, 28)  # studio.render's header colour
+TITLE_TEXT = (235, 235, 235)
+
+
+def wrap_title(text: str, width: int, scale: float = TITLE_SCALE) -> list[str]:
+    """``text`` split at spaces into lines that fit ``width`` px; a word longer than a line is
+    cut into pieces that fit, so no line is ever clipped. cv2's font is ASCII: "·" becomes "-"."""
+    text = text.replace("·", "-").encode("ascii", "replace").decode()
+
+    def fits(line: str) -> bool:
+        return cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] <= width - 8
+
+    lines: list[str] = []
+    for word in text.split():
+        while not fits(word) and len(word) > 1:  # a long word: the longest head that fits,
+            heads = [
+                j for j in range(1, len(word)) if fits(word[:j])
+            ]  # ending at / or - if one does
+            breaks = [j for j in heads if word[j - 1] in "/-"]
+            k = max(breaks or heads or [1])
+            if lines and fits(f"{lines[-1]} {word[:k]}"):
+                lines[-1] = f"{lines[-1]} {word[:k]}"
+            else:
+                lines.append(word[:k])
+            word = word[k:]
+        if lines and fits(f"{lines[-1]} {word}"):
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    return lines or [""]
+
+
+def titled(tile: np.ndarray, title: str | Sequence[str], lines: int | None = None) -> np.ndarray:
+    """``tile`` under a dark header holding ``title`` (a str, or one str per line), each line
+    wrapped to the tile's width; ``lines`` pads the header to that many lines (tiles of a row
+    share one height)."""
+    parts = [title] if isinstance(title, str) else list(title)
+    text = [ln for part in parts for ln in wrap_title(part, tile.shape[1])]
+    n = max(len(text), lines or 0)
+    header = np.full((n * TITLE_LINE + 6, tile.shape[1], 3), TITLE_BACKGROUND, np.uint8)
+    for k, line in enumerate(text):
+        cv2.putText(
+            header,
+            line,
+            (4, TITLE_LINE * (k + 1)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            TITLE_SCALE,
+            TITLE_TEXT,
+            1,
+            cv2.LINE_AA,
+        )
+    return np.concatenate([header, tile], axis=0)
+
+
+def title_lines(title: str | Sequence[str], width: int) -> int:
+    """How many header lines ``titled`` needs for ``title`` on a tile ``width`` px wide."""
+    parts = [title] if isinstance(title, str) else list(title)
+    return sum(len(wrap_title(part, width)) for part in parts)
+
+
+def tile_row(
+    real: np.ndarray | None,
+    decoded: Sequence[tuple[np.ndarray, str | Sequence[str]]],
+    height: int,
+    what: str,
+    truth: np.ndarray | str | None = None,
+) -> np.ndarray:
+    """Real | each decoded picture (with its title) [| truth], upscaled to ``height`` px, each
+    under a full title (wrapped, never clipped). A missing real frame (imagination past the
+    recording) is a grey placeholder; ``truth`` is the simulator's frame, or a str saying why
+    there is none (shown on a placeholder)."""
+    from wmgen.studio.render import grid, placeholder, upscale
+
+    pictures = [(upscale(img, height), title) for img, title in decoded]
+    width = pictures[0][0].shape[1]
+    real_tile = (
+        upscale(real, height) if real is not None else placeholder(height, width, "no real frame")
+    )
+    tiles = [(real_tile, f"real {what}"), *pictures]
+    if truth is not None:
+        sim = (
+            placeholder(height, width, truth) if isinstance(truth, str) else upscale(truth, height)
+        )
+        tiles.append((sim, f"simulator {what}"))
+    lines = max(title_lines(title, tile.shape[1]) for tile, title in tiles)
+    return grid([titled(tile, title, lines) for tile, title in tiles], columns=len(tiles), gap=4)
+
+
 def pair(
     real: np.ndarray | None,
     decoded: np.ndarray,
@@ -72,26 +163,9 @@ def pair(
     decoder: str,
     truth: np.ndarray | str | None = None,
 ) -> np.ndarray:
-    """Real | decoded side by side, each labelled and upscaled to ``height`` px (studio.render
-    tiles); a missing real frame (imagination past the recording) is a grey placeholder.
-    ``truth``, when given, is a third tile: the simulator's frame, or a str saying why there
-    is none (shown on a placeholder)."""
-    from wmgen.studio.render import grid, labelled, placeholder, upscale
-
-    dec = upscale(decoded, height)
-    real_tile = (
-        upscale(real, height)
-        if real is not None
-        else placeholder(height, dec.shape[1], "no real frame")
-    )
-    tiles = [labelled(real_tile, f"real {what}"), labelled(dec, f"decoded {what} ({decoder})")]
-    if truth is not None:
-        if isinstance(truth, str):
-            sim = placeholder(height, dec.shape[1], truth)
-        else:
-            sim = upscale(truth, height)
-        tiles.append(labelled(sim, f"simulator {what}"))
-    return grid(tiles, columns=len(tiles), gap=4)
+    """Real | decoded side by side (``tile_row`` with one decoded picture titled
+    "decoded <what>" and the decoder's name)."""
+    return tile_row(real, [(decoded, [f"decoded {what}", decoder])], height, what, truth)
 
 
 def draw_path(

@@ -1,15 +1,21 @@
 """``wmgen view``: the viser server and each browser tab's controls.
 
-``ViewerServer(ViewConfig)`` loads the checkpoint, its decoders and (optionally) a
-dataset *before* any socket opens, so bad flags fail with one line. ``start()`` binds
+``ViewerServer(ViewConfig)`` loads the checkpoint, its decoder menu
+(``viewer.decoder_menu``: the given decoder folders, the ones shipped for the checkpoint and
+the jointly trained one) and (optionally) a dataset *before* any socket opens, so bad flags
+fail with one line. ``start()`` binds
 ``host:port`` (127.0.0.1 by default; a port in use is an error, never silently moved)
 and gives every browser tab that connects its own ``ClientApp``: a ``ViewerSession``
 (``viewer.app``), its own GUI handles (``client.gui``), its own 3D scene
 (``client.scene``) and one worker thread. GUI callbacks only put commands on the
-worker's queue, so the page stays responsive while the model runs; the worker steps
-the session, then pushes the frames as JPEG (``gui.add_image(format="jpeg")``) and
-the scene in one ``client.atomic()`` batch. ``serve_forever()`` returns on SIGTERM or
-Ctrl-C after ``stop()``.
+worker's queue, so the page stays responsive while the model runs. The worker runs every
+queued job before it draws (a newer step supersedes an older pending frame, nothing is
+queued up), then sends the GUI — frames as JPEG (``gui.add_image(format="jpeg")``), status,
+dream-meter — as one ``client.atomic()`` batch of GUI messages only, which viser's page
+applies at once, without waiting for a 3D frame. The 3D scene follows ``SCENE_GAP_S`` later
+in a batch of its own, unless a newer job came in meanwhile (then it waits for that job's
+frame); only what changed is sent (``SceneView``), and the "3D scene" checkbox turns it
+off. ``serve_forever()`` returns on SIGTERM or Ctrl-C after ``stop()``.
 
 Security (docs/viewer.md, "Security"): every HTTP request and websocket handshake passes
 ``RequestGuard`` before viser sees it (Host, Origin, and the URL token for a non-loopback
@@ -27,11 +33,23 @@ model's) adds a third tile to the camera and BEV images, the simulator under the
 applied actions (``ViewerSession.truth``), and the BEV IoU of the decoded frame against it
 to the status; a recorded episode says it has no simulator.
 
+A/B mode (checkbox, Decoder folder): the camera and BEV images show the same step through
+two decoders side by side, each tile titled with its decoder and its measured ms/frame
+(``ViewerSession.ms_per_frame``).
+
+Dream-meter: a gauge of how far imagination has drifted from observation at the cursor —
+KL(q‖p) in nats while the episode has a real frame at that time, the prior's mean std
+after — and the "observe / imagine" buttons: play and step follow the recording (the
+posterior on the real frames, ``Command("observe")``) or imagine under *control*. Taps and
+pushes always imagine (and switch to imagine); past the recording observe switches to
+imagine.
+
 3D scene (ego frame of the step under the cursor: x forward, y left, z up, metres):
 the decoded BEV as a textured plane on the ground, the ego as a box at the origin,
 the timeline's ego path in magenta (warm-up = recorded poses, imagined steps = the
 kinematic bicycle of the applied actions, see ``viewer.frames``) and the recorded
-drive's path in green.
+drive's path in green. The paths sit in world coordinates under one node, ``/world``,
+moved by the inverse of the cursor's pose, so a scrub sends one transform.
 """
 
 from __future__ import annotations
@@ -51,7 +69,8 @@ from pathlib import Path
 
 import numpy as np
 from wmgen.viewer import frames as fr
-from wmgen.viewer.app import PUSH_DEG, TAPS, Command, ViewerSession
+from wmgen.viewer.app import PUSH_DEG, TAPS, Command, StepRecord, ViewerSession
+from wmgen.viewer.decoder_menu import decoder_menu, pick_default
 from wmgen.viewer.export import EXPORT_SUFFIXES
 from wmgen.viewer.guard import LOOPBACK_HOSTS, WILDCARD_HOSTS, RequestGuard, guarded_serve
 from wmgen.viewer.truth import UNAVAILABLE, readout
@@ -65,19 +84,30 @@ TAP_LABELS = {
     "▲ accelerate": "accelerate",
     "▼ brake": "brake",
 }
+DREAM_MODES = ("observe", "imagine")  # the dream-meter's buttons
 SETTLE_S = 0.25  # a client must stay connected this long after its GUI is sent to get an episode
 STOP_S = 2.0  # stop(): the whole shutdown's budget (SIGTERM must exit within 3 s)
+GRID_HALF_M, GRID_CELL_M = 40.0, 5.0  # the 3D ground grid: 80 m square, 5 m cells
+SCENE_GAP_S = 0.03  # the 3D scene's batch follows the GUI's this much later (a window of its own)
+# dream-meter gauge: KL per state dimension on a log scale from KL_LOW (observing: ~0.25 nats
+# on small-wm and small-bev-wm) to KL_HIGH (a push: 1.5 and 3.5); the prior's std linearly up
+# to 1 (a unit Gaussian: the prior knows nothing)
+KL_LOW, KL_HIGH = 0.2, 3.0
+METER_COLOURS = ((0.34, "green"), (0.67, "yellow"), (1.01, "red"))  # gauge fraction -> colour
 
 
 @dataclass(frozen=True)
 class ViewConfig:
     checkpoint: str = "checkpoints/small-wm"
-    decoder: str = "stylegan"
-    decoder_checkpoint: str | None = None  # a `wmgen train-decoder` folder (e.g. diffusion)
+    # the decoder shown first: "joint", or a decoder name (the menu's first of it); None = the
+    # menu's first (a given or shipped decoder when there is one, else the joint one)
+    decoder: str | None = None
+    decoder_checkpoints: tuple[str, ...] = ()  # `wmgen train-decoder` folders: each joins the menu
+    shipped_decoders: bool = True  # the menu lists the decoders shipped for the checkpoint too
     data: str | None = None  # dataset for recorded episodes; None = fresh drives only
     host: str = "127.0.0.1"
     port: int = 8080  # 0 = any free port (tests)
-    export_dir: str = "out/viewer-exports"  # out/ is ignored by git
+    export_dir: str = "out/viewer-exports"  # under out/, which .gitignore covers
     max_clients: int = 8  # tabs served at once; more get a "viewer full" note and no episode
     warmup: int = 4  # real frames the posterior filters before imagination starts
     fresh_frames: int = 60  # real frames driven for a fresh episode (compared while they last)
@@ -86,6 +116,10 @@ class ViewConfig:
     jpeg_quality: int = 80
 
     def __post_init__(self) -> None:
+        folders = self.decoder_checkpoints
+        if isinstance(folders, (str, Path)):  # one folder given bare
+            folders = (folders,)
+        object.__setattr__(self, "decoder_checkpoints", tuple(str(f) for f in folders))
         if not 0 <= self.port <= 65535:
             raise ValueError(f"--port must be in 0..65535, got {self.port}")
         if self.warmup < 1:
@@ -122,7 +156,6 @@ class ViewerServer:
 
     def __init__(self, cfg: ViewConfig) -> None:
         from wmgen.model.pretrained import load_world_model
-        from wmgen.studio.decoding import resolve_decoder
         from wmgen.studio.episodes import recorded_drives
 
         self.cfg = cfg
@@ -133,13 +166,12 @@ class ViewerServer:
                 "cannot "
                 "imagine; give a world-model run (mode wm), e.g. --checkpoint checkpoints/small-wm"
             )
-        own = self.model.cfg.decoder
-        self.decoders = {own: resolve_decoder(self.model, own)}
-        if cfg.decoder != own or cfg.decoder_checkpoint:
-            self.decoders[cfg.decoder] = resolve_decoder(
-                self.model, cfg.decoder, cfg.decoder_checkpoint, model_checkpoint=cfg.checkpoint
-            )
-        self.default_decoder = cfg.decoder
+        self.menu = decoder_menu(
+            self.model, cfg.checkpoint, cfg.decoder_checkpoints, cfg.shipped_decoders
+        )
+        self.decoders = {c.label: c.decoder for c in self.menu}  # dropdown label -> decoder
+        self.titles = {c.label: c.title for c in self.menu}  # dropdown label -> picture title
+        self.default_decoder = pick_default(self.menu, cfg.decoder).label
         self.drives = recorded_drives(cfg.data) if cfg.data else []
         if cfg.data and not self.drives:
             raise WmgenError(
@@ -287,13 +319,22 @@ class ClientApp:
     def __init__(self, owner: ViewerServer, client) -> None:
         self.owner, self.client, self.cfg = owner, client, owner.cfg
         self.session = ViewerSession(
-            owner.model, owner.decoders, owner.meta.get("sensors"), owner.cfg.warmup
+            owner.model,
+            owner.decoders,
+            owner.meta.get("sensors"),
+            owner.cfg.warmup,
+            titles=owner.titles,
         )
         self.session.set_decoder(owner.default_decoder)
         self.jobs: queue.Queue = queue.Queue()
         self.playing = False
+        self.dream = "imagine"  # what play and step do: "observe" (the recording) or "imagine"
+        self.note = ""  # a one-off line for the status (e.g. why observe switched to imagine)
         self.last_export = ""
         self.frames_sent = 0  # for tests and the benchmark
+        self._scene_dirty = False
+        self._scene_frame = None  # the colourised decoded BEV the scene shows next
+        self._next_tick = 0.0  # time.monotonic() of the next play step
         self._quit = threading.Event()
         self._thread = threading.Thread(
             target=self._run, name=f"wmgen-view-{client.client_id}", daemon=True
@@ -306,21 +347,34 @@ class ClientApp:
         gui, o = self.client.gui, self.owner
         gui.configure_theme(control_width="large")
         self.gui_status = gui.add_markdown("**starting…**")
-        self.gui_truth = gui.add_checkbox(
-            "truth (simulator)",
-            False,
-            hint="show what the simulator does under the same applied actions (fresh episodes)",
+        self.gui_meter_md = gui.add_markdown("**dream-meter**")
+        self.gui_meter = gui.add_progress_bar(0.0, color="green")
+        self.gui_dream = gui.add_button_group(
+            "observe / imagine",
+            DREAM_MODES,
+            hint="what play and step do from here: follow the recording's real frames "
+            "(posterior) or imagine (prior)",
         )
         blank = np.zeros((self.cfg.image_height, 2 * self.cfg.image_height, 3), np.uint8)
         q = self.cfg.jpeg_quality
         self.gui_camera = gui.add_image(blank, label="camera", format="jpeg", jpeg_quality=q)
         self.gui_bev = gui.add_image(blank, label="BEV", format="jpeg", jpeg_quality=q)
+        self.gui_truth = gui.add_checkbox(
+            "truth (simulator)",
+            False,
+            hint="show what the simulator does under the same applied actions (fresh episodes)",
+        )
+        self.gui_scene = gui.add_checkbox(
+            "3D scene",
+            True,
+            hint="draw the 3D view; off, only the pictures and the status update (the fastest)",
+        )
         with gui.add_folder("Drive"):
             self.gui_control = gui.add_dropdown(
                 "control",
                 CONTROL_MODES,
                 initial_value="policy",
-                hint="what Play and Step apply: the policy or the sliders",
+                hint="what Play and Step apply when imagining: the policy or the sliders",
             )
             self.gui_steer = gui.add_slider("steering °", -45.0, 45.0, 1.0, 0.0, hint="+ = left")
             self.gui_accel = gui.add_slider("acceleration", -1.0, 1.0, 0.05, 0.0, hint="× 5 m/s²")
@@ -336,13 +390,27 @@ class ClientApp:
             )
             self.gui_restore = gui.add_button("restore last branch")
             self.gui_reset = gui.add_button("reset")
+        labels = tuple(o.decoders)
         with gui.add_folder("Decoder"):
             self.gui_decoder = gui.add_dropdown(
-                "decoder", tuple(o.decoders), initial_value=o.default_decoder
+                "decoder",
+                labels,
+                initial_value=o.default_decoder,
+                hint="the decoder that renders the latents (A/B: the left one)",
+            )
+            self.gui_decoder_md = gui.add_markdown("")
+            self.gui_ab = gui.add_checkbox(
+                "A/B: two decoders",
+                False,
+                visible=len(labels) > 1,
+                hint="the same rollout through two decoders, side by side",
+            )
+            self.gui_decoder_b = gui.add_dropdown(
+                "decoder B", labels, initial_value=_other(labels, o.default_decoder), visible=False
             )
             temporal = any(d.takes_steps for d in o.decoders.values())
             self.gui_dsteps = gui.add_slider("diffusion steps", 1, 50, 1, 4, visible=temporal)
-        with gui.add_folder("Episode", expand_by_default=False):
+        with gui.add_folder("Episode"):
             options = ("recorded", "fresh") if o.drives else ("fresh",)
             self.gui_source = gui.add_dropdown("source", options, initial_value=options[0])
             first = int(o.drives[0]["index"]) if o.drives else 0
@@ -356,18 +424,14 @@ class ClientApp:
             )
             self.gui_seed = gui.add_number("seed", 0, min=0, step=1)
             self.gui_start = gui.add_button("start episode")
-        with gui.add_folder("Export", expand_by_default=False):
+        with gui.add_folder("Export"):
             self.gui_export = gui.add_button_group("export rollout", list(EXPORT_SUFFIXES))
             self.gui_export_md = gui.add_markdown(
                 f"files go to `{Path(self.cfg.export_dir).resolve()}`"
             )
         self._wire()
-        self.client.scene.add_grid(
-            "/grid", width=80, height=80, cell_size=5.0, position=(0, 0, -0.02)
-        )
-        self.client.scene.add_box(
-            "/ego", color=(255, 150, 40), dimensions=(5.0, 2.0, 1.5), position=(0, 0, 0.75)
-        )
+        bev_cfg = _bev_config(o.meta.get("sensors"), o.model.cfg.bev_size)
+        self.scene = SceneView(self.client.scene, bev_cfg)
 
     def _wire(self) -> None:
         put = self.jobs.put
@@ -386,10 +450,18 @@ class ClientApp:
             if value in EXPORT_SUFFIXES:
                 put(("export", value))
 
+        def dream(e) -> None:  # likewise: only a known mode passes
+            if e.target.value in DREAM_MODES:
+                put(("dream", e.target.value))
+
         self.gui_export.on_click(export)
+        self.gui_dream.on_click(dream)
         self.gui_decoder.on_update(lambda _: put(("decoder", None)))
+        self.gui_decoder_b.on_update(lambda _: put(("redraw", None)))
         self.gui_dsteps.on_update(lambda _: put(("decoder", None)))
-        self.gui_truth.on_update(lambda _: put(("truth", None)))
+        self.gui_ab.on_update(lambda _: put(("ab", None)))
+        self.gui_truth.on_update(lambda _: put(("redraw", None)))
+        self.gui_scene.on_update(lambda _: put(("scene", None)))
 
         def scrub(e) -> None:
             if e.client is not None:  # a person moved it (server-side updates have no client)
@@ -435,20 +507,30 @@ class ClientApp:
             self.session.close()
             self.owner._worker_done(self)
 
+    def _busy(self) -> bool:
+        return self.playing or bool(self.session.state.pending)
+
+    def _next_job(self, timeout: float | None = None):
+        """The next job: a queued one, else a play tick once it is due, else None after
+        ``timeout`` (default: until the tick, or 0.5 s when not playing)."""
+        wait = max(0.0, self._next_tick - time.monotonic()) if self._busy() else 0.5
+        try:
+            return self.jobs.get(timeout=wait if timeout is None else min(timeout, wait))
+        except queue.Empty:
+            if self._busy() and time.monotonic() >= self._next_tick:
+                self._next_tick = time.monotonic() + 1.0 / self.cfg.fps
+                return ("tick", None)
+            return None
+
     def _loop(self) -> None:
-        period = 1.0 / self.cfg.fps
+        job = None
         while self.running:
-            busy = self.playing or bool(self.session.state.pending)
-            try:
-                job = self.jobs.get(timeout=period if busy else 0.5)
-            except queue.Empty:
-                job = ("tick", None) if busy else None
+            job = job or self._next_job()
             if job is None:
                 continue
-            if job[0] == "quit":
-                return
             try:
-                self._do(*job)
+                if not self._do_all(job):
+                    return
                 if not self.running:  # the tab closed while the model ran
                     return
                 self._render()
@@ -462,14 +544,54 @@ class ClientApp:
                 traceback.print_exc()
                 self.playing = False
                 self.gui_status.content = f"**internal error:** {type(e).__name__}: {e}"
+            job = None
+            if self._scene_dirty and self.running:
+                # the scene goes in a batch of its own, after the GUI's; a person's job arriving
+                # first supersedes it (its own frame brings the scene up to date)
+                try:
+                    job = self.jobs.get(timeout=SCENE_GAP_S)
+                except queue.Empty:
+                    self._send_scene()
 
-    def _manual(self) -> Command:
-        return Command("manual", float(self.gui_steer.value), float(self.gui_accel.value))
+    def _do_all(self, job) -> bool:
+        """Do ``job``, then every job queued behind it, before one frame is drawn (a newer
+        step supersedes an older pending frame). False when a "quit" came."""
+        while job is not None:
+            if job[0] == "quit":
+                return False
+            self._do(*job)
+            try:
+                job = self.jobs.get_nowait()
+            except queue.Empty:
+                job = None
+        return True
+
+    def _manual(self, label: str) -> Command:
+        return Command(
+            "manual", float(self.gui_steer.value), float(self.gui_accel.value), label=label
+        )
+
+    def _control(self, what: str) -> Command:
+        """The command of a play or step: the recording's next frame in observe mode (while it
+        has one), else the policy or the sliders."""
+        s = self.session
+        if self.dream == "observe":
+            if s.can_observe():
+                return Command("observe", label=f"{what}: observe")
+            self.dream = "imagine"
+            self.note = (
+                f"the recording ends at t = {s.state.episode.frames - 1}: nothing more to "
+                "observe, imagining from here"
+            )
+        if self.gui_control.value == "policy":
+            return Command("policy", label=f"{what}: policy")
+        return self._manual(f"{what}: sliders")
 
     def _do(self, kind: str, arg) -> None:
         s = self.session
         if kind == "start":
-            self.playing = False
+            self.playing, self.dream = False, "imagine"
+            self.gui_play.label = "▶ play"
             self.gui_status.content = (
                 "**starting the episode…** (the expert drives, the posterior warms up)"
             )
@@ -480,19 +602,31 @@ class ClientApp:
                     self.gui_scenario.value, int(self.gui_seed.value), self.cfg.fresh_frames
                 )
         elif kind == "tick":
-            mode = self.gui_control.value
-            s.step(Command("policy") if mode == "policy" else self._manual())
+            s.step(self._control("▶ play"))
         elif kind == "step":
-            s.step(Command("policy") if self.gui_control.value == "policy" else self._manual())
+            s.step(self._control("step"))
         elif kind == "tap":
             steer, accel = TAPS[arg]
-            s.step(Command("manual", steer, accel))
+            self.dream = "imagine"  # steering is imagined: the recording cannot follow it
+            label = next(k for k, v in TAP_LABELS.items() if v == arg)
+            s.step(Command("manual", steer, accel, label=label))
         elif kind == "push":
+            self.dream = "imagine"
             s.queue_push(arg)
             s.step()  # the first push step now; the rest play out at the tick rate
+            self._next_tick = time.monotonic() + 1.0 / self.cfg.fps
         elif kind == "play":
             self.playing = not self.playing
             self.gui_play.label = "⏸ pause" if self.playing else "▶ play"
+            self._next_tick = time.monotonic()
+        elif kind == "dream":  # arg: one of DREAM_MODES, checked in _wire
+            if arg == "observe" and not s.can_observe():
+                self.note = (
+                    f"nothing to observe after t = {s.current.t}: the recording ends at "
+                    f"t = {s.state.episode.frames - 1}"
+                )
+            else:
+                self.dream = arg
         elif kind == "scrub":
             self.playing = False
             self.gui_play.label = "▶ play"
@@ -503,22 +637,48 @@ class ClientApp:
             s.restore_branch()
         elif kind == "reset":
             s.reset()
-        elif kind == "truth":
-            pass  # the checkbox changed: the frame is rendered again below, with or without truth
-        elif kind == "set_decoder":  # from code (benchmark): select a decoder by name
+        elif kind == "redraw":
+            pass  # a checkbox or the B decoder changed: the frame is drawn again below
+        elif kind == "ab":
+            self.gui_decoder_b.visible = bool(self.gui_ab.value)
+        elif kind == "scene":
+            self.scene.show(bool(self.gui_scene.value))
+        elif kind == "set_decoder":  # from code (benchmark, tests): select a decoder by label
             self.gui_decoder.value = arg
+            s.set_decoder(arg, self._steps_for(arg))
         elif kind == "decoder":
             name = self.gui_decoder.value
-            temporal = self.owner.decoders[name].takes_steps
-            steps = min(max(int(self.gui_dsteps.value), 1), 50)  # the slider's range: a raw
-            s.set_decoder(name, steps if temporal else None)  # client may send any number
+            s.set_decoder(name, self._steps_for(name))
         elif kind == "export":  # arg: one of EXPORT_SUFFIXES, checked in _wire
             from wmgen.viewer.export import export_timeline
 
-            meta = {"checkpoint": str(self.owner.meta.get("path"))}
+            meta = {
+                "checkpoint": str(self.owner.meta.get("path")),
+                # the decoders' folders, for the episode bundle written beside the export
+                "decoders": {c.label: c.folder and str(c.folder) for c in self.owner.menu},
+            }
             path = export_timeline(s, self.cfg.export_dir, arg, meta)
             self.last_export = str(path)
             self.gui_export_md.content = f"wrote `{self.last_export}`"
+
+    def _steps_for(self, name: str) -> int | None:
+        """The diffusion-steps slider for a decoder that samples (clamped: a raw client may
+        send any number), None for the others."""
+        if name not in self.owner.decoders:
+            raise ValueError(f"unknown decoder {name!r}")
+        if not self.owner.decoders[name].takes_steps:
+            return None
+        return min(max(int(self.gui_dsteps.value), 1), 50)
+
+    # ------------------------------------------------------------------ drawing
+
+    def shown_decoders(self) -> list[str]:
+        """The decoders the pictures show: the chosen one, and in A/B mode decoder B."""
+        shown = [self.session.state.decoder]
+        b = self.gui_decoder_b.value
+        if self.gui_ab.value and b in self.owner.decoders and b not in shown:
+            shown.append(b)
+        return shown
 
     def _render(self) -> None:
         s, h = self.session, self.cfg.image_height
@@ -526,12 +686,21 @@ class ClientApp:
             return
         st, rec = s.state, s.current
         show_truth = bool(self.gui_truth.value)
-        f = s.frame(truth=show_truth)
-        imagined, recorded = s.path()
-        bev_cfg = _bev_config(self.owner.meta.get("sensors"), st.episode.bev.shape[1])
-        dec_bev = fr.draw_path(
-            fr.upscale_nearest(f["decoded_bev"], 4), bev_cfg, imagined, colour=(255, 0, 255)
-        )
+        shown = self.shown_decoders()
+        frames = [
+            s.frame(truth=show_truth and k == 0, decoder=name) for k, name in enumerate(shown)
+        ]
+        f = frames[0]
+        imagined, _ = s.path()
+        bev_cfg = self.scene.bev_cfg
+        cams, bevs = [], []
+        for name, fk in zip(shown, frames):
+            speed, title = _ms_text(s.ms_per_frame(name)), s.titles[name]
+            cams.append((fk["decoded_rgb"], ["decoded camera", title, speed]))
+            dec_bev = fr.draw_path(
+                fr.upscale_nearest(fk["decoded_bev"], 4), bev_cfg, imagined, colour=(255, 0, 255)
+            )
+            bevs.append((dec_bev, ["decoded BEV", title, speed]))
         truth_cam = truth_bev = None
         truth_line = ""
         if show_truth and s.has_truth:
@@ -540,44 +709,206 @@ class ClientApp:
         elif show_truth:
             truth_cam = truth_bev = "no simulator"
             truth_line = f"\n\n{UNAVAILABLE}"
-        cam = fr.pair(f["real_rgb"], f["decoded_rgb"], h, "camera", st.decoder, truth_cam)
-        bev = fr.pair(f["real_bev"], dec_bev, h, "BEV", st.decoder, truth_bev)
-        a = rec.applied
-        applied = "—" if a is None else f"{a[0] * 45:+.0f}°, {a[1]:+.2f}"
-        kl = "—" if math.isnan(rec.kl) else f"{rec.kl:.2f} nats"
-        status = (
-            f"**step {st.cursor}** / {len(st.steps) - 1} · t = {rec.t} · {rec.kind} "
-            f"({rec.source})"
-            f"{' · ▶ playing' if self.playing else ''}\n\n"
-            f"applied: {applied} · policy: {rec.policy_action[0] * 45:+.0f}°, "
-            f"{rec.policy_action[1]:+.2f}\n\n"
-            f"prior std {rec.prior_std:.3f} · KL(q‖p) {kl} · speed {rec.speed:.1f} m/s\n\n"
-            f"episode `{st.episode.source}` ({st.episode.frames} real frames, warm-up {st.warmup})"
-            f" · branches kept {len(st.branches)}"
-            f"{truth_line}"
-        )
-        extent = bev_cfg.size * bev_cfg.resolution
-        with self.client.atomic():
+        cam = fr.tile_row(f["real_rgb"], cams, h, "camera", truth_cam)
+        bev = fr.tile_row(f["real_bev"], bevs, h, "BEV", truth_bev)
+        meter, value, colour = dream_meter(rec, self.dream, st.episode.frames)
+        note, self.note = self.note, ""
+        status = status_text(s, self.playing) + truth_line
+        if note:
+            status += f"\n\n*{note}*"
+        shown_md = " · ".join(f"**{n}** ({_ms_text(s.ms_per_frame(n))})" for n in shown)
+        with self.client.atomic():  # GUI messages only: the page shows them without a 3D frame
             self.gui_camera.image = cam
             self.gui_bev.image = bev
             self.gui_status.content = status
+            self.gui_meter_md.content = meter
+            self.gui_meter.value = value
+            self.gui_meter.color = colour
+            self.gui_decoder_md.content = f"shown: {shown_md}"
             self.gui_scrub.max = max(1, len(st.steps) - 1)
             self.gui_scrub.value = st.cursor
-            sc = self.client.scene
-            # viser lays an image's rows along its local -y: flip the rows, then turn the plane
-            # by -90° about z, so that image up = ego forward (+x) and image right = ego right (-y)
-            sc.add_image(
+        self.client.flush()
+        self.frames_sent += 1
+        if self.scene.visible:
+            self._scene_frame = f["decoded_bev"]
+            self._scene_dirty = True
+
+    def _send_scene(self) -> None:
+        """The 3D scene of the step under the cursor, in a batch after the GUI's."""
+        self._scene_dirty = False
+        s = self.session
+        if s.state.episode is None or not self.scene.visible:
+            return
+        with self.client.atomic():
+            self.scene.update(s, self._scene_frame)
+        self.client.flush()
+
+
+def _other(labels: tuple[str, ...], first: str) -> str:
+    """The B decoder's first value: the joint one (the menu's last) unless it is ``first``."""
+    return next((lb for lb in reversed(labels) if lb != first), first)
+
+
+def _ms_text(ms: float | None) -> str:
+    return "—" if ms is None else f"{ms:.0f} ms/frame"
+
+
+def _deg(steer: float) -> str:
+    """A steering action in [-1, 1] as a signed front-wheel angle (+ = left), never "-0°"."""
+    deg = round(float(steer) * 45.0)
+    return f"{deg:+d}°" if deg else "0°"
+
+
+def _action(a) -> str:
+    return "—" if a is None else f"steering {_deg(a[0])}, accel {float(a[1]):+.2f}"
+
+
+def asked_text(rec: StepRecord) -> str:
+    """What the person asked for that produced step ``rec``."""
+    c = rec.command
+    if c is None:
+        return "— (warm-up: the recorded drive)"
+    label = c.label or c.kind
+    if c.kind == "manual":
+        return f"{label} (steering {_deg(c.steer_deg / 45.0)}, accel {c.accel:+.2f})"
+    if c.kind == "observe":
+        return f"{label} (the recorded drive's action, the real frame)"
+    return label
+
+
+def status_text(s: ViewerSession, playing: bool) -> str:
+    """The status markdown: the step, what was asked, applied and what the policy would do
+    (for the step into the cursor), the model's readouts, the episode."""
+    st, rec = s.state, s.current
+    prev = st.steps[st.cursor - 1] if st.cursor > 0 else None
+    what = {
+        "real": "real frame (posterior)",
+        "imagined": "imagined (prior)",
+        "observed": "observed (posterior on the real frame)",
+    }[rec.kind]
+    kl = "—" if math.isnan(rec.kl) else f"{rec.kl:.2f} nats"
+    into = f"step {st.cursor - 1} → {st.cursor}" if prev is not None else "the first frame"
+    return (
+        f"**step {st.cursor}** / {len(st.steps) - 1} · t = {rec.t} · {what}"
+        f"{' · ▶ playing' if playing else ''}\n\n"
+        f"{into}: **asked** {asked_text(rec)} · "
+        f"**applied** {_action(None if prev is None else prev.applied)} · "
+        f"**policy would** {_action(None if prev is None else prev.policy_action)}\n\n"
+        f"next: **policy** {_action(rec.policy_action)} · prior std {rec.prior_std:.3f} · "
+        f"KL(q‖p) {kl} · speed {rec.speed:.1f} m/s\n\n"
+        f"episode `{st.episode.source}` ({st.episode.frames} real frames, warm-up {st.warmup})"
+        f" · branches kept {len(st.branches)}"
+    )
+
+
+def dream_meter(rec: StepRecord, dream: str, frames: int) -> tuple[str, float, str]:
+    """(markdown, gauge value 0-100, colour): how far imagination has drifted from observation
+    at step ``rec`` — KL(q‖p) while the episode has a real frame at its time, else the prior's
+    mean std."""
+    if not math.isnan(rec.kl):
+        per_dim = rec.kl / rec.state.shape[-1]  # nats per state dimension: comparable across models
+        x = math.log(max(per_dim, KL_LOW) / KL_LOW) / math.log(KL_HIGH / KL_LOW)
+        text = (
+            f"**dream-meter** · KL(q‖p) **{rec.kl:.1f} nats** ({per_dim:.2f} per state dim): "
+            f"the real frame at t = {rec.t} against what the prior expected"
+        )
+    else:
+        x = rec.prior_std
+        text = (
+            f"**dream-meter** · prior std **{rec.prior_std:.3f}**: no real frame after "
+            f"t = {frames - 1}, the prior's own spread"
+        )
+    x = min(max(x, 0.0), 1.0)
+    colour = next(c for limit, c in METER_COLOURS if x < limit)
+    mode = {
+        "observe": "play and step follow the recording (the posterior on its real frames)",
+        "imagine": "play and step imagine (the prior) under *control*",
+    }[dream]
+    return f"{text}\n\nmode **{dream}**: {mode}", 100.0 * x, colour
+
+
+class SceneView:
+    """The 3D scene of one tab, sent as changes: static nodes once, the recorded path once
+    per episode, the timeline's path when it changed, the BEV texture and one transform per
+    frame; ``show(False)`` hides it and stops the updates."""
+
+    def __init__(self, scene, bev_cfg) -> None:
+        self.sc, self.bev_cfg = scene, bev_cfg
+        self.visible = True
+        self.extent = bev_cfg.size * bev_cfg.resolution
+        # the ground grid as plain lines: viser's shader grid costs ~150 ms a frame in software
+        # WebGL at 1280×800 (a browser without a GPU), these ~5 ms
+        self.grid = scene.add_line_segments(
+            "/grid",
+            _grid_segments(GRID_HALF_M, GRID_CELL_M),
+            (200, 200, 200),
+            thickness=1.0,
+            thickness_units="screen",
+        )
+        self.ego = scene.add_box(
+            "/ego", color=(255, 150, 40), dimensions=(5.0, 2.0, 1.5), position=(0, 0, 0.75)
+        )
+        self.world = scene.add_frame("/world", show_axes=False)  # world frame, seen from the ego
+        self.bev = None  # the decoded BEV plane (ego frame)
+        self.recorded = self.imagined = None  # path handles (world frame)
+        self._episode = None  # the episode whose recorded path is drawn
+        self._path_key = None  # the timeline the imagined path was drawn from
+
+    def show(self, on: bool) -> None:
+        self.visible = on
+        for node in (self.grid, self.ego, self.world, self.bev):
+            if node is not None:
+                node.visible = on
+
+    def update(self, s: ViewerSession, decoded_bev: np.ndarray) -> None:
+        """Bring the scene to the cursor of ``s``; ``decoded_bev``: its colourised BEV (h, w, 3)."""
+        st = s.state
+        # viser lays an image's rows along its local -y: flip the rows, then turn the plane
+        # by -90° about z, so that image up = ego forward (+x) and image right = ego right (-y)
+        texture = np.ascontiguousarray(np.flipud(fr.upscale_nearest(decoded_bev, 4)))
+        if self.bev is None:
+            self.bev = self.sc.add_image(
                 "/bev",
-                np.ascontiguousarray(np.flipud(fr.upscale_nearest(f["decoded_bev"], 4))),
-                extent,
-                extent,
+                texture,
+                self.extent,
+                self.extent,
                 format="jpeg",
-                position=((bev_cfg.ego_row - 0.5) * extent, 0.0, 0.0),
+                position=((self.bev_cfg.ego_row - 0.5) * self.extent, 0.0, 0.0),
                 wxyz=(math.sqrt(0.5), 0.0, 0.0, -math.sqrt(0.5)),
             )
-            _polyline(sc, "/path/imagined", imagined, (255, 0, 255), 0.35)
-            _polyline(sc, "/path/recorded", recorded, (60, 200, 90), 0.2)
-        self.frames_sent += 1
+        else:
+            self.bev.image = texture
+        if self._episode is not st.episode:
+            self._episode = st.episode
+            self.recorded = _polyline(
+                self.sc,
+                self.recorded,
+                "/world/recorded",
+                st.episode.ego_pose[:, :2],
+                (60, 200, 90),
+                0.2,
+            )
+        key = (id(st.steps), len(st.steps), st.steps[-1].uid)
+        if key != self._path_key:
+            self._path_key = key
+            poses = np.stack([r.pose[:2] for r in st.steps])
+            self.imagined = _polyline(
+                self.sc, self.imagined, "/world/imagined", poses, (255, 0, 255), 0.35
+            )
+        x, y, yaw = (float(v) for v in s.current.pose)
+        c, si = math.cos(yaw), math.sin(yaw)
+        self.world.wxyz = (math.cos(yaw / 2), 0.0, 0.0, -math.sin(yaw / 2))  # rotate by -yaw
+        self.world.position = (-(c * x + si * y), si * x - c * y, 0.0)  # -R(-yaw) (x, y)
+
+
+def _grid_segments(half: float, cell: float) -> np.ndarray:
+    """A square ground grid, ``half`` metres each way, as line segments (N, 2, 3) [m] just
+    below the ground."""
+    ticks = np.arange(-half, half + 1e-6, cell)
+    along_x = [((-half, v), (half, v)) for v in ticks]
+    along_y = [((v, -half), (v, half)) for v in ticks]
+    xy = np.array(along_x + along_y, np.float32)  # (N, 2, 2)
+    return np.concatenate([xy, np.full((*xy.shape[:2], 1), -0.02, np.float32)], axis=2)
 
 
 def _bev_config(sensors: dict | None, size: int):
@@ -588,9 +919,14 @@ def _bev_config(sensors: dict | None, size: int):
     return BEVConfig(size=size)
 
 
-def _polyline(scene, name: str, xy: np.ndarray, colour, thickness: float) -> None:
+def _polyline(scene, handle, name: str, xy: np.ndarray, colour, thickness: float):
+    """A path (N, 2) [m] as line segments at 0.1 m height: the handle's points updated, or
+    the node made when there is none yet; returns the handle."""
     if len(xy) < 2:
-        return
+        xy = np.concatenate([xy, xy])[:2] if len(xy) else np.zeros((2, 2))  # a point: a dot
     pts = np.concatenate([xy, np.full((len(xy), 1), 0.1)], axis=1).astype(np.float32)  # (N, 3)
     segments = np.stack([pts[:-1], pts[1:]], axis=1)  # (N-1, 2, 3)
-    scene.add_line_segments(name, segments, colour, thickness=thickness)
+    if handle is None:
+        return scene.add_line_segments(name, segments, colour, thickness=thickness)
+    handle.points = segments
+    return handle

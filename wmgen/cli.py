@@ -260,7 +260,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def cmd_view(args: argparse.Namespace) -> int:
     from wmgen.viewer.server import ViewConfig, ViewerServer
 
-    cfg = _config(ViewConfig, args)
+    cfg = _config(ViewConfig, args, decoder_checkpoints=tuple(args.decoder_checkpoints or ()))
     app = ViewerServer(cfg)  # loads and checks everything before a socket opens
     if cfg.needs_token:
         print(f"warning: --host {cfg.host}: the viewer may be reachable from the network; it serves "
@@ -277,7 +277,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 def cmd_decode(args: argparse.Namespace) -> int:
     from wmgen.studio.decode import DecodeConfig, format_summary, parse_episode_ids, run_decode
 
-    if args.data is not None and args.episodes is None:
+    if args.data is not None and args.episodes is None and args.bundle is None:
         raise UserError("--data needs --episodes IDS (e.g. 0,2,5-7 or all)")
     cfg = _config(DecodeConfig, args, episodes=parse_episode_ids(args.episodes) if args.episodes else (),
                   imagine=tuple(args.imagine or ()), progress=not (args.quiet or args.json))
@@ -309,10 +309,12 @@ def cmd_train_decoder(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from wmgen.report import ReportConfig, build_report, json_path
+    from wmgen.studio.decode import DecoderChoice
 
     cfg = _config(ReportConfig, args, data_drives=args.drives, results=tuple(args.results or ()),
                   fresh_eval=not args.no_eval, fidelity=not args.no_fidelity, progress=not args.quiet)
     report = build_report(cfg)
+    print(DecoderChoice.from_dict(report["decoder_choice"]).describe())
     print(f"wrote {args.out} and {json_path(args.out)}: {report['summary']['flags']} finding(s)")
     for f in report["summary"]["findings"]:
         print(f"  [{f['section']}] {f['text']}")
@@ -494,9 +496,12 @@ def _add_view(sub) -> None:
     p = _command(sub, "view", cmd_view, "Steer an imagined episode in the browser (viser).")
     p.add_argument("--checkpoint", default=d["checkpoint"],
                    help=f"world-model run or step folder (default {d['checkpoint']})")
-    p.add_argument("--decoder", default=d["decoder"], help=f"decoder shown first (default {d['decoder']}, the model's own)")
-    p.add_argument("--decoder-checkpoint", default=d["decoder_checkpoint"], metavar="DIR",
-                   help="a decoder folder from `wmgen train-decoder` (e.g. diffusion) for --decoder")
+    p.add_argument("--decoder", default=d["decoder"],
+                   help="decoder shown first: 'joint' (trained with the model) or a decoder name (default: the "
+                        "first given or shipped decoder, else the joint one)")
+    p.add_argument("--decoder-checkpoint", action="append", dest="decoder_checkpoints", metavar="DIR",
+                   help="a decoder folder from `wmgen train-decoder`; repeatable, each joins the decoder menu "
+                        "beside the joint decoder and the ones shipped for the checkpoint")
     p.add_argument("--data", default=d["data"], help="dataset directory for recorded episodes (default: fresh drives only)")
     p.add_argument("--host", default=d["host"],
                    help=f"address to bind (default {d['host']}; any other address, e.g. 0.0.0.0 = reachable "
@@ -511,18 +516,24 @@ def _add_view(sub) -> None:
 
 
 def _add_decode(sub) -> None:
-    from wmgen.studio.decode import DecodeConfig
+    from wmgen.studio.decode import DEFAULT_CHECKPOINT, JOINT, DecodeConfig
 
     d = _defaults(DecodeConfig)
     p = _command(sub, "decode", cmd_decode, "Render real episodes beside decoded reconstructions and imagined rollouts "
                                             "(mp4, webm, png grids, summary.json with quality metrics).")
     p.add_argument("--checkpoint", default=d["checkpoint"],
-                   help=f"world-model run or step_* folder (default {d['checkpoint']})")
-    p.add_argument("--decoder", default=d["decoder"],
-                   help=f"registered decoder name (see `wmgen decoders`; default {d['decoder']})")
+                   help=f"world-model run or step_* folder (default: the bundle's with --bundle, else {DEFAULT_CHECKPOINT})")
+    p.add_argument("--decoder", default=d["decoder"], metavar="NAME",
+                   help=f"{JOINT} (the decoder trained with the world model) or a registered decoder (`wmgen decoders`): "
+                        "the first folder of it shipped for the checkpoint (default: the first decoder shipped for the "
+                        f"checkpoint, listed in its decoders.json or beside it, else {JOINT})")
     p.add_argument("--decoder-checkpoint", default=d["decoder_checkpoint"], metavar="DIR",
-                   help="decoder folder from `wmgen train-decoder` (needed for post-hoc decoders)")
-    p.add_argument("--data", default=d["data"], metavar="DIR", help="dataset directory of recorded episodes")
+                   help="a decoder folder of your own from `wmgen train-decoder`")
+    p.add_argument("--bundle", default=d["bundle"], metavar="FILE",
+                   help="replay an episode bundle that `wmgen view` wrote beside an export (X.webm.bundle.json): its "
+                        "episode, warm-up and logged actions, decoded again and checked against the export's frames")
+    p.add_argument("--data", default=d["data"], metavar="DIR",
+                   help="dataset directory of recorded episodes (with --bundle: where the bundle's dataset is now)")
     p.add_argument("--episodes", default=None, metavar="IDS", help="drive indices with --data: 0,2,5-7 or all")
     p.add_argument("--scenario", default=d["scenario"], help="drive one fresh episode of this scenario instead")
     p.add_argument("--seed", type=int, default=d["seed"], help=f"seed of the fresh drive (default {d['seed']})")
@@ -593,17 +604,25 @@ def _add_train_decoder(sub) -> None:
 
 def _add_report(sub) -> None:
     from wmgen.report import ReportConfig
+    from wmgen.studio.decode import JOINT
 
     d = _defaults(ReportConfig)
     p = _command(sub, "report", cmd_report,
                  "Write a self-contained HTML safety-inspection report (+ report.json) of a checkpoint.")
-    p.add_argument("--checkpoint", required=True, help="run directory or step_* folder written by `wmgen train`")
+    p.add_argument("--checkpoint", default=None,
+                   help="run directory or step_* folder written by `wmgen train` (needed unless --bundle names one)")
     p.add_argument("--out", required=True, help="the .html file to write; report.json goes beside it")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an earlier report (its .html, .json and fresh-eval .eval.json)")
-    p.add_argument("--decoder", default=d["decoder"], help=f"registered decoder (default {d['decoder']}, the model's own)")
+    p.add_argument("--decoder", default=d["decoder"], metavar="NAME",
+                   help=f"{JOINT} (the decoder trained with the world model) or a registered decoder: the first folder "
+                        "of it shipped for the checkpoint (default: the first decoder shipped for the checkpoint, "
+                        f"else {JOINT})")
     p.add_argument("--decoder-checkpoint", default=d["decoder_checkpoint"],
-                   help="folder of a post-hoc decoder (`wmgen train-decoder`)")
+                   help="folder of a post-hoc decoder of your own (`wmgen train-decoder`)")
+    p.add_argument("--bundle", default=d["bundle"], metavar="FILE",
+                   help="report on an episode bundle of `wmgen view` instead: its episode replayed, real beside decoded "
+                        "frames and the action log (and provenance; the other sections are left out)")
     p.add_argument("--scenarios", type=_csv, default=list(d["scenarios"]),
                    help=f"scenarios of the fresh drives (default {_show(d['scenarios'])})")
     p.add_argument("--seeds", type=int, default=d["seeds"], help=f"fresh held-out drives per scenario (default {d['seeds']})")
@@ -638,6 +657,7 @@ def _add_report(sub) -> None:
 
 def _add_demo(sub) -> None:
     from wmgen.demo import DemoConfig
+    from wmgen.studio.decode import JOINT
 
     d = _defaults(DemoConfig)
     p = _command(sub, "demo", cmd_demo,
@@ -650,6 +670,11 @@ def _add_demo(sub) -> None:
     p.add_argument("--checkpoints", default=d["checkpoints"],
                    help="folder with small-wm/ and small-bc/ (default: the shipped)")
     p.add_argument("--workers", type=int, default=d["workers"], help=f"evaluation worker processes (default {d['workers']})")
+    p.add_argument("--decoder", default=d["decoder"], metavar="NAME",
+                   help=f"decoder of the videos, report and viewer: {JOINT} or a registered name (default: the first "
+                        f"decoder shipped for the world model, else {JOINT}; as `wmgen decode`)")
+    p.add_argument("--decoder-checkpoint", default=d["decoder_checkpoint"], metavar="DIR",
+                   help="a decoder folder of your own from `wmgen train-decoder`")
     p.add_argument("--overwrite", action="store_true", help="rerun into the --out of an earlier demo")
     p.add_argument("--quiet", action="store_true", help="no stage headers or progress bars")
 
@@ -663,7 +688,9 @@ def _add_fidelity(sub) -> None:
                  "prior and in a fork of the simulator, score the decoded frames against the "
                  "simulated ones beside the frozen and ego-warp baselines, forecast collisions.")
     p.add_argument("--checkpoint", required=True, help="world-model run or step_* folder (mode wm: it needs a prior)")
-    p.add_argument("--decoder", default=d["decoder"], help=f"registered decoder (default {d['decoder']}, the model's own)")
+    p.add_argument("--decoder", default=d["decoder"], metavar="NAME",
+                   help="joint (the decoder trained with the world model) or a registered decoder (default: the "
+                        "first decoder shipped for the checkpoint, else the joint one)")
     p.add_argument("--decoder-checkpoint", default=d["decoder_checkpoint"], metavar="DIR",
                    help="decoder folder from `wmgen train-decoder` for --decoder")
     p.add_argument("--scenarios", type=_csv, default=list(d["scenarios"]),

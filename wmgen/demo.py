@@ -18,6 +18,11 @@ for a few steps (they drive badly: this checks the pipeline, not the method), th
 same stages at a tiny scale.
 
 Everything is written under ``out`` (default ``out/demo``); the end prints where.
+
+Decoder: the counterfactual videos, the report and the viewer render with the first decoder
+shipped for the world model (``checkpoints/small-wm-stylegan`` for the shipped one), else the
+joint one, unless ``decoder`` / ``decoder_checkpoint`` say otherwise (``decoder="joint"``: the
+joint one); which one is printed and recorded in ``demo.json`` (``decoder``).
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ class DemoConfig:
     progress: bool = True
     checkpoints: str | None = None  # folder holding small-wm/ and small-bc/ (default: the shipped ones)
     workers: int = 2
+    decoder: str | None = None  # None: the first decoder shipped for the world model, else the joint one
+    decoder_checkpoint: str | None = None  # a decoder folder of one's own (`wmgen train-decoder`)
     overwrite: bool = False  # rerun into an earlier demo's ``out`` (its tiny checkpoints are reused)
 
     @property
@@ -108,18 +115,20 @@ def _train_tiny(out: Path, progress: bool) -> tuple[str, str, str]:
     return str(data), runs["wm"], runs["bc"]
 
 
-def _counterfactual_video(out: Path, wm: str, scale: _Scale, progress: bool) -> list[str]:
+def _counterfactual_video(out: Path, wm: str, scale: _Scale, cfg: DemoConfig) -> tuple[list[str], dict]:
+    """The decode stage's videos and its DecoderChoice (as a dict)."""
     from wmgen.studio.decode import DecodeConfig, run_decode
 
     summary = run_decode(DecodeConfig(
         out=str(out / "decode"), overwrite=True, checkpoint=wm, scenario="highway", seed=50_000_000, frames=scale.decode_frames,
-        warmup=scale.warmup, horizon=scale.horizon, imagine=("push:30@0-2", "push:-30@0-2"), progress=progress,
+        warmup=scale.warmup, horizon=scale.horizon, imagine=("push:30@0-2", "push:-30@0-2"), progress=cfg.progress,
+        decoder=cfg.decoder, decoder_checkpoint=cfg.decoder_checkpoint,
     ))
     files = []
     for ep in summary["episodes"]:
         files.append(ep["reconstruction"]["files"]["webm"])
         files += [im["files"]["webm"] for im in ep["imagined"]]
-    return files
+    return files, summary["decoder_choice"]
 
 
 def run_demo(cfg: DemoConfig) -> dict:
@@ -167,7 +176,11 @@ def run_demo(cfg: DemoConfig) -> dict:
 
     n += 1
     _stage(n, total, "counterfactual: decode a fresh drive and imagined ±30° pushes to video", cfg.progress)
-    written["videos"] = _counterfactual_video(out, wm, scale, cfg.progress)
+    written["videos"], decoder = _counterfactual_video(out, wm, scale, cfg)
+    from wmgen.studio.decode import DecoderChoice
+
+    said = DecoderChoice.from_dict(decoder).describe()
+    print(said, flush=True)
 
     n += 1
     _stage(n, total, "safety report", cfg.progress)
@@ -175,30 +188,34 @@ def run_demo(cfg: DemoConfig) -> dict:
     report = build_report(ReportConfig(
         checkpoint=wm, out=str(html), scenarios=scale.scenarios[:1] if tiny else scale.scenarios, seeds=1,
         steps=scale.report_steps, results=tuple(paths), warmup=scale.warmup, horizon=scale.horizon,
-        real_steps=scale.real_steps, progress=cfg.progress,
+        real_steps=scale.real_steps, progress=cfg.progress, decoder=cfg.decoder, decoder_checkpoint=cfg.decoder_checkpoint,
         overwrite=True))  # the demo's own folder, checked above: a rerun replaces its report
     written.update(report=str(html), report_json=str(json_path(html)))
     if cfg.progress:
         print(f"report: {report['summary']['flags']} finding(s); open file://{html.resolve()}", flush=True)
 
-    atomic_write_json(out / DEMO_FILE, {"complete": True, "written": written})
-    print(f"\nwmgen demo finished in {time.perf_counter() - t0:.0f} s; wrote:", flush=True)
+    atomic_write_json(out / DEMO_FILE, {"complete": True, "written": written, "decoder": decoder})
+    print(f"\nwmgen demo finished in {time.perf_counter() - t0:.0f} s; {said}; wrote:", flush=True)
     for k, v in written.items():
         for p in ([v] if isinstance(v, str) else v):
             print(f"  {k:14s} {p}", flush=True)
     if cfg.serve:
         n += 1
         _stage(n, total, "viewer (Ctrl-C stops it)", cfg.progress)
-        _serve(wm, cfg.port)
+        _serve(wm, cfg)
     return written
 
 
-def _serve(checkpoint: str, port: int) -> None:
+def _serve(checkpoint: str, cfg: DemoConfig) -> None:
     try:
         from wmgen.viewer.server import ViewConfig, ViewerServer
     except ImportError as e:
         raise WmgenError(f"the viewer cannot start ({e}); rerun with --no-serve, or install wmgen's viewer extra") from e
-    app = ViewerServer(ViewConfig(checkpoint=checkpoint, port=port))
+    # the viewer's own default picks the same decoder; only what the user gave is passed on
+    given = {"decoder": cfg.decoder} if cfg.decoder is not None else {}
+    if cfg.decoder_checkpoint is not None:
+        given["decoder_checkpoints"] = (cfg.decoder_checkpoint,)
+    app = ViewerServer(ViewConfig(checkpoint=checkpoint, port=cfg.port, **given))
     url = app.start()
     app.serve_forever(on_ready=lambda: print(f"wmgen viewer: open {url} (Ctrl-C or SIGTERM stops it)", flush=True))
     if app.workers:  # as `wmgen view`: a worker still inside torch or the simulator could abort

@@ -46,7 +46,7 @@ GAP_BINS_M = (0.0, 1.0, 3.0, 6.0)  # reliability table: smallest decoded gap in 
 class FidelityConfig:
     checkpoint: str
     out: str  # results .json; the markdown table goes beside it (.md)
-    decoder: str = "stylegan"
+    decoder: str | None = None  # None: the first decoder shipped for the checkpoint, else the joint one; "joint"
     decoder_checkpoint: str | None = None
     scenarios: tuple[str, ...] = ("highway", "merge", "roundabout", "racetrack")
     seeds: int = 2  # drives per scenario
@@ -127,14 +127,14 @@ def _load(cfg: FidelityConfig):
 
     from wmgen.model.pretrained import load_world_model
     from wmgen.sim.config import SensorConfig
-    from wmgen.studio.decoding import resolve_decoder
+    from wmgen.studio.decode import choose_decoder
     from wmgen.studio.imagine import require_prior
 
     model, meta = load_world_model(cfg.checkpoint)
     require_prior(model, f"{cfg.checkpoint}")
     if not meta.get("sensors"):
         raise WmgenError(f"{cfg.checkpoint}: the checkpoint records no sensor config; retrain it with this wmgen")
-    decoder = resolve_decoder(model, cfg.decoder, cfg.decoder_checkpoint, cfg.checkpoint)
+    decoder, _ = choose_decoder(model, cfg.checkpoint, cfg.decoder, cfg.decoder_checkpoint)
     torch.manual_seed(0)
     return model.eval(), decoder, SensorConfig.from_dict(meta["sensors"]), meta
 

@@ -112,10 +112,24 @@ class GridEncoder(nn.Module):
         self.register_buffer("route_uv", uv[None], persistent=False)  # (1, Gh, Gw, 2)
         self.route_pool = max(1, round(cfg.cell_m / bev_resolution))
         self.register_buffer("coords", self.geometry.coordinates()[None], persistent=False)
+        self._lift_key, self._lift_value = None, None  # the last rig's projected cells (_lift_points)
 
     @property
     def out_channels(self) -> int:
         return self.cfg.feature_channels + 1 + 3 + 2 + 2  # lifted, seen, range (3), route (2), position (2)
+
+    def _lift_points(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, h: int, w: int):
+        """``GridGeometry.lift_points``, kept for the last camera rig: the cameras of a drive (and of
+        a dataset) do not move, so deployment and training project the cells once."""
+        key = self._lift_key
+        if key is not None and key[2] == (h, w, intrinsics.device, intrinsics.dtype) \
+                and key[0].shape == intrinsics.shape and key[1].shape == extrinsics.shape \
+                and torch.equal(key[0], intrinsics) and torch.equal(key[1], extrinsics):
+            return self._lift_value
+        value = self.geometry.lift_points(intrinsics, extrinsics, h, w)
+        self._lift_key, self._lift_value = (intrinsics.detach().clone(), extrinsics.detach().clone(),
+                                             (h, w, intrinsics.device, intrinsics.dtype)), value
+        return value
 
     def lift(self, rgb: torch.Tensor, tokens: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor
              ) -> torch.Tensor:
@@ -125,7 +139,7 @@ class GridEncoder(nn.Module):
         side = round(tokens.shape[3] ** 0.5)  # the ViT's square patch grid
         tok = tokens.flatten(0, 2).transpose(1, 2).reshape(-1, tokens.shape[-1], side, side)
         feats = feats + F.interpolate(self.token_map(tok), size=feats.shape[-2:], mode="bilinear", align_corners=False)
-        uv, valid = self.geometry.lift_points(intrinsics, extrinsics, h, w)  # (B, NCAM, K·Gh, Gw, 2)
+        uv, valid = self._lift_points(intrinsics, extrinsics, h, w)  # (B, NCAM, K·Gh, Gw, 2)
         uv = uv[:, None].expand(-1, t, -1, -1, -1, -1).flatten(0, 2)  # (B·T·NCAM, K·Gh, Gw, 2)
         valid = valid[:, None].expand(-1, t, -1, -1, -1).flatten(0, 2).to(feats)  # (B·T·NCAM, K·Gh, Gw)
         sampled = F.grid_sample(feats, uv, mode="bilinear", padding_mode="zeros", align_corners=False)

@@ -66,12 +66,10 @@ MODEL_PRESETS: dict[str, WorldModelConfig] = {
         image_size=224, bev_size=192,
     ),
 }
-# The grid's KL is a per-cell mean (the reconstruction terms are per-pixel means). As in the vector
-# ``small`` preset it trains the prior and, through the warp, the policy, not the representation
-# (history_kl_grad 0, the posterior's side at 0.001), and the posterior starts at σ 0.2. Overfitting
-# four training windows, the decoded vehicle IoU after 160 steps is 0.63 with these settings and 0.71
-# with no KL; with the posterior's side at 0.1 and the KL's gradient into the history it was 0.00
-# after 120.
+# The grid presets' KL trains the prior and, through the warp, the policy, but not the
+# representation (no gradient into the history, the posterior's side at 0.001; the posterior
+# starts at σ 0.2): a KL reaching the representation kept the cars out of the state
+# (docs/scene-grid.md, "The KL's footing").
 _GRID_LOSS = LossConfig(decode_frames=4, action_weight=10.0, kl_weight=1.0, kl_dyn=0.5, kl_rep=0.001,
                         free_nats=0.5, history_kl_grad=0.0)
 MODEL_PRESETS["tiny-bev"] = replace(

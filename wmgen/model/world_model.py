@@ -41,59 +41,40 @@ LATENTS = ("vector", "bev")
 
 @dataclass(frozen=True)
 class LossConfig:
-    action_weight: float = 1.0  # L1 action (Laplace likelihood)
+    """Weights of the negated ELBO's terms and of the gradient paths through the KL.
+
+    The reconstruction terms are per-pixel means; the KL is in nats summed over the state (the
+    grid layout: summed over a cell's channels, averaged over cells). The measurements behind
+    each preset's values are in docs/results.md and docs/scene-grid.md.
+    """
+
+    action_weight: float = 1.0  # L1 action (a Laplace likelihood)
     kl_weight: float = 1.0
-    # The KL is in nats summed over the state; the reconstruction terms are per-pixel means.
-    # With MILE's 0.75 / 0.25 the small preset's posterior carried 0.6 nats per step and its
-    # policy never learned (action L1 0.111 over the first 100 of 1800 steps, 0.136 over the
-    # last 100), so the posterior's side is weighted lightly and the prior's side — which trains
-    # the prior and, through a_{t-1}, the policy — keeps DreamerV3's 0.5: over 1000 steps the
-    # action L1 then fell 0.110 -> 0.083 (BC, same data and steps: 0.106 -> 0.063). The gap to
-    # BC is still open (docs/results.md); treat these as the best measured, not settled.
     kl_dyn: float = 0.5  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
     kl_rep: float = 0.01  # weight of KL(q ‖ sg(p)): regularises the posterior
     free_nats: float = 1.0  # the posterior's KL(q ‖ sg(p)) below this per step is not penalised
-    # The same floor on the dynamics term would cut the KL's gradient to the prior — and through
-    # a_{t-1} to the policy, the paper's recovery signal — whenever KL < free nats; so it is 0.
+    # the same floor on the dynamics side; 0 keeps the KL's gradient to the prior (and through
+    # a_{t-1} to the policy) at every step
     free_nats_dyn: float = 0.0
-    # Scale of the KL's gradient into the policy through a_{t-1} (the prior's input). 1 = the
-    # paper: the KL trains the policy. That same path lets the KL use the action as a channel to
-    # the prior (a_t carrying whatever helps predict s_{t+1}), against the L1 imitation term: the
-    # small preset's wm policy did not fit the expert (open-loop action L1 0.11 after 2000 steps,
-    # BC 0.03 with the same network; docs/results.md). 0 = the world model is only an auxiliary
-    # task of the shared encoder/history; values between scale the gradient.
+    # scale of the KL's gradient into the policy through a_{t-1}: 1 = the paper (the KL trains the
+    # policy), 0 = the world model is an auxiliary task of the shared encoder and history
     policy_kl_grad: float = 1.0
-    # Scale of the same KL's gradient into H_{t-1} (the prior's other input), and through it into
-    # the GRU, the earlier posterior samples and the encoder. 1 = the paper. With kl_weight 1 the
-    # KL's gradient (both sides) was 15-23x the action term's in the encoder, posterior head and
-    # GRU of the small preset, and the representation collapsed (docs/results.md); 0 leaves the
-    # representation to the reconstruction and action terms (as in BC) while the KL still trains
-    # the prior and, through a_{t-1}, the policy (and, through the policy's inputs, a little of
-    # the representation: 0.8 % of it in the tiny test model).
+    # scale of the KL's gradient into H_{t-1} and through it into the GRU, earlier samples and the
+    # encoder: 1 = the paper, 0 = the representation learns from reconstruction and action only
     history_kl_grad: float = 1.0
-    # Weight (beside kl_dyn) of KL(sg(q_t) ‖ p(sg(H_t-1), a_t-1)) with a_t-1 the action *applied* in
-    # the data, not the policy's: it trains the prior as a dynamics model of what happened. In
-    # expert data the action is nearly a function of the history, and the prior learned to ignore it
-    # (swapping a_t-1 moved its mean 3-6 % of what swapping H_t-1 did; docs/results.md, "Why"),
-    # which bounds how much the policy-side KL can teach. With data whose applied actions leave the
-    # expert's (``wmgen collect --action-noise`` or ``--disturb``) and kl_applied > 0, this term alone trains the prior's
-    # weights; the policy-side KL keeps training the policy through a_t-1 but no longer the prior,
-    # which would otherwise learn that the action does not matter. 0 = the paper.
+    # weight of KL(sg(q_t) ‖ p(sg(H_t-1), a_t-1)) with the action *applied* in the data: trains the
+    # prior as a dynamics model of what happened (useful on pushed or noised data, where applied
+    # and expert actions differ); with it, the policy-side KL no longer trains the prior. 0 = the paper
     kl_applied: float = 0.0
     # reconstruct only this many random frames of each episode (an unbiased estimate of the
-    # per-frame mean; the decoder dominates CPU cost); None = every frame, as in the paper
+    # per-frame mean; the decoder dominates the cost); None = every frame, as in the paper
     decode_frames: int | None = None
-    # Imagined pushes (not in the paper; its mechanism made explicit):
-    # from a random frame t0 of each episode, the frozen world model imagines the policy's own
-    # drive after a steering push (``recover_push`` in action units, positive or negative at
-    # random, held ``recover_push_frames`` frames), and KL(sg(q_{t0+k}) ‖ p_k) over the next
-    # ``recover_horizon`` frames pulls the imagined states back to the demonstration's. Only the
-    # policy learns from it (the prior, the GRU and the start state are frozen), so the policy
-    # learns to pick actions that steer the imagined drive back to the demonstrated one.
-    # 0 = off (the paper).
+    # Imagined pushes (not in the paper): from a random frame t0 the frozen world model imagines
+    # the policy's drive after a steering push, and KL(sg(q_{t0+k}) ‖ p_k) over the next frames
+    # pulls it back to the demonstration; only the policy learns from it. 0 = off (the paper).
     recover_weight: float = 0.0
     recover_horizon: int = 8  # frames imagined from t0: the push's, then the policy's to correct it
-    recover_push: float = 30.0 / 45.0  # the study's 30° push
+    recover_push: float = 30.0 / 45.0  # steering action of the push (30°)
     recover_push_frames: int = 3
 
     def __post_init__(self) -> None:

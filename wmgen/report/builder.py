@@ -10,6 +10,16 @@ the self-contained HTML.
 
 The returned dict is exactly what ``report.json`` holds (no images); the HTML shows the
 same numbers (each one carries its JSON path in a ``data-key`` attribute).
+
+The decoder is ``wmgen.studio.decode.choose_decoder``'s: without ``decoder`` and
+``decoder_checkpoint`` the first decoder shipped for the world model, else the joint one;
+``decoder="joint"`` asks for the joint one. ``report.json`` records the choice
+(``decoder``, ``decoder_choice``).
+
+With ``bundle`` (an episode bundle of ``wmgen view``, ``wmgen.studio.bundle``) the report is
+about that episode alone: it is replayed (``wmgen.report.replay``) and shown real beside decoded
+with its action log, followed by the provenance; the world model is the bundle's unless
+``checkpoint`` is given (its sha256 must match either way).
 """
 
 from __future__ import annotations
@@ -27,10 +37,11 @@ REPORT_FORMAT = "wmgen-report-v1"
 
 @dataclass(frozen=True)
 class ReportConfig:
-    checkpoint: str  # run directory or step_* folder written by `wmgen train`
+    checkpoint: str | None  # run directory or step_* folder written by `wmgen train` (None: the bundle's)
     out: str  # the HTML file; report.json goes beside it (same basename)
-    decoder: str = "stylegan"  # registered decoder name
+    decoder: str | None = None  # None: the first shipped decoder, else the joint one (choose_decoder)
     decoder_checkpoint: str | None = None  # folder of a post-hoc decoder (`wmgen train-decoder`)
+    bundle: str | None = None  # an episode bundle of `wmgen view`: report on its replayed episode only
     scenarios: tuple[str, ...] = ("highway", "roundabout")
     seeds: int = 2  # fresh held-out drives per scenario
     steps: int = 80  # frames per fresh drive (10 Hz)
@@ -56,6 +67,10 @@ class ReportConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if self.checkpoint is None and self.bundle is None:
+            raise ValueError("report: give --checkpoint RUN (or --bundle FILE, whose world model it names)")
+        if self.bundle is not None and self.results:
+            raise ValueError("report: --bundle reports on the bundle's episode alone; drop --results")
         for name in ("seeds", "steps", "warmup", "horizon", "real_steps", "eval_steps", "data_drives",
                      "collision_stride", "frames_shown", "fidelity_drives"):
             if getattr(self, name) < 1:
@@ -96,7 +111,11 @@ class Context:
     meta: dict
     sensors: object  # SensorConfig
     decoder: object
+    choice: object = None  # wmgen.studio.decode.DecoderChoice: which decoder, and why
+    bundle: object = None  # wmgen.studio.bundle.EpisodeBundle in the bundle mode
+    compare: bool = False  # the bundle mode: the decoder is the bundle's, so frames are checked
     views: list[EpisodeView] = field(default_factory=list)
+    drive_rows: list[dict] = field(default_factory=list)  # drives inspected besides ``views`` (the bundle's)
     imagined: list = field(default_factory=list)  # (name, view, start frame, readings) per imagined rollout
     skipped: list[str] = field(default_factory=list)  # drives too short to inspect
     bar: object = None
@@ -171,9 +190,11 @@ def gather_episodes(ctx: Context) -> None:
                     ctx.views.append(_view(ctx, alt, heldout=True))
 
 
-def _sections():
-    from wmgen.report import counterfactual, fidelity, sections
+def _sections(cfg: ReportConfig):
+    from wmgen.report import counterfactual, fidelity, replay, sections
 
+    if cfg.bundle is not None:
+        return [("Replayed episode", replay.replayed_episode), ("Provenance", sections.provenance)]
     return [
         ("Real drives: filtering and decoding", gather_episodes),
         ("Reconstruction", sections.reconstruction),
@@ -197,7 +218,6 @@ def build_report(cfg: ReportConfig) -> dict:
 def _build(cfg: ReportConfig) -> dict:
     from wmgen.fileio import check_output
     from wmgen.model.pretrained import load_world_model
-    from wmgen.report import core
     from wmgen.report.html import write_html
     from wmgen.report.sections import summarise
     from wmgen.sim.config import SensorConfig
@@ -212,12 +232,23 @@ def _build(cfg: ReportConfig) -> dict:
         if not Path(p).is_file():
             raise FileNotFoundError(f"--results {p}: file not found (write one with `wmgen eval --out`)")
         load_results(p)  # a file of the wrong shape is named before any work
-    model, meta = load_world_model(cfg.checkpoint)
+    bundle, compare = None, False
+    if cfg.bundle is not None:
+        from wmgen.studio.bundle import EpisodeBundle, load_for_replay
+
+        bundle = EpisodeBundle.load(cfg.bundle)
+        model, meta, decoder, choice, compare = load_for_replay(bundle, cfg.checkpoint, cfg.decoder,
+                                                                cfg.decoder_checkpoint)
+    else:
+        from wmgen.studio.decode import choose_decoder
+
+        model, meta = load_world_model(cfg.checkpoint)
+        decoder, choice = choose_decoder(model, cfg.checkpoint, cfg.decoder, cfg.decoder_checkpoint, meta["path"])
     if not meta.get("sensors"):
-        raise WmgenError(f"{cfg.checkpoint}: the checkpoint records no sensor config; retrain it with this wmgen")
-    decoder = core.resolve_decoder(model, cfg.decoder, cfg.decoder_checkpoint)
-    ctx = Context(cfg=cfg, model=model, meta=meta, sensors=SensorConfig.from_dict(meta["sensors"]), decoder=decoder)
-    steps = _sections()
+        raise WmgenError(f"{meta['path']}: the checkpoint records no sensor config; retrain it with this wmgen")
+    ctx = Context(cfg=cfg, model=model, meta=meta, sensors=SensorConfig.from_dict(meta["sensors"]), decoder=decoder,
+                  choice=choice, bundle=bundle, compare=compare)
+    steps = _sections(cfg)
     result: dict = {}
     media: dict = {}
     bar = None
@@ -240,11 +271,13 @@ def _build(cfg: ReportConfig) -> dict:
         "format": REPORT_FORMAT,
         "checkpoint": meta["path"],
         "mode": model.cfg.mode,
-        "decoder": cfg.decoder,
+        "decoder": choice.label,
+        "decoder_choice": choice.to_dict(),
+        "bundle": cfg.bundle,
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "drives": [{"name": v.name, "source": v.ep.source, "scenario": v.ep.scenario, "seed": v.ep.seed,
                     "appearance": v.ep.appearance, "frames": v.ep.frames,
-                    "heldout_appearance": v.heldout_appearance} for v in ctx.views],
+                    "heldout_appearance": v.heldout_appearance} for v in ctx.views] + ctx.drive_rows,
         "skipped_drives": ctx.skipped,
         "sections": result,
     }
@@ -268,7 +301,7 @@ def report_outputs(cfg: ReportConfig) -> list[Path]:
     given, the fresh evaluation's results (``X.eval.json``)."""
     out = Path(cfg.out)
     files = [out, json_path(out)]
-    if not cfg.results and cfg.fresh_eval:
+    if not cfg.results and cfg.fresh_eval and cfg.bundle is None:
         files.append(out.with_suffix(".eval.json"))
     return files
 

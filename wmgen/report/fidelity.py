@@ -28,13 +28,15 @@ VERDICT_HORIZON_S = 1.0  # the verdict compares the predictors at the horizon ne
 FEW_FORKS = 30  # below this many forks the verdict says it is a first look
 
 
-def fidelity_config(cfg):
-    """The ``FidelityConfig`` of the report's small run (frames kept for clips, nothing written)."""
+def fidelity_config(cfg, choice=None):
+    """The ``FidelityConfig`` of the report's small run (frames kept for clips, nothing written);
+    ``choice`` (the report's DecoderChoice) sets its decoder, else FidelityConfig's default stays."""
     from wmgen.fidelity.run import FidelityConfig
 
+    decoder = {} if choice is None else {"decoder": choice.name, "decoder_checkpoint": choice.folder}
     return FidelityConfig(  # with keep_frames nothing is written to ``out``
-        checkpoint=cfg.checkpoint, out=str(Path(cfg.out).with_suffix(".fidelity.json")), decoder=cfg.decoder,
-        decoder_checkpoint=cfg.decoder_checkpoint, scenarios=tuple(cfg.scenarios), seeds=cfg.fidelity_drives,
+        checkpoint=cfg.checkpoint, out=str(Path(cfg.out).with_suffix(".fidelity.json")), **decoder,
+        scenarios=tuple(cfg.scenarios), seeds=cfg.fidelity_drives,
         starts_per_drive=1, plans=tuple(cfg.fidelity_plans), horizons=tuple(cfg.fidelity_horizons),
         warmup=cfg.warmup, workers=cfg.workers, keep_frames=True, progress=False,
     )
@@ -207,7 +209,7 @@ def fidelity(ctx) -> tuple[dict, dict]:
     from wmgen.report import core
 
     cfg = ctx.cfg
-    fcfg = fidelity_config(cfg)
+    fcfg = fidelity_config(cfg, ctx.choice)
     title = "Is imagination faithful?"  # no colon: the summary and the nav show a title up to its first one
     method = _method(cfg, fcfg)
     if not cfg.fidelity:

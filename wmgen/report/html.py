@@ -16,7 +16,7 @@ from pathlib import Path
 from wmgen.fileio import atomic_write_text
 
 SUMMARY_PER_SECTION = 3
-SECTION_ORDER = ("reconstruction", "surprise", "counterfactuals", "collisions", "fidelity", "closed_loop",
+SECTION_ORDER = ("replay", "reconstruction", "surprise", "counterfactuals", "collisions", "fidelity", "closed_loop",
                  "provenance")
 
 _CSS = """
@@ -144,7 +144,8 @@ def _summary(report: dict, page: Page) -> str:
               "kl_frames_above": ("training-appearance frames above the KL threshold", "", 0),
               "imagined_recoveries": ("pushes recovered in imagination", "", 0),
               "real_recoveries": ("pushes recovered in the simulator", "", 0), "pushes": ("pushes", "", 0),
-              "predicted_collisions": ("predicted collisions", "", 0), "driving_score": ("driving score", "", 2)}
+              "predicted_collisions": ("predicted collisions", "", 0), "driving_score": ("driving score", "", 2),
+              "replay_frames_matched": ("decoded frames equal to the export's", "", 0)}
     cells = []
     for k in s["headline"]:
         if k in labels:
@@ -182,16 +183,21 @@ def render_html(report: dict, media: dict) -> str:
                       page.num(f"drives.{i}.heldout_appearance")] for i, d in enumerate(report["drives"])],
                     n=f"{len(report['drives'])} drives")
     skipped = "".join(f'<p class="na">Skipped: {esc(x)}</p>' for x in report.get("skipped_drives", []))
+    how = ("the episode of the bundle " + esc(report["bundle"]) + ", re-loaded (recorded) or re-driven (fresh) and "
+           "replayed under its logged actions." if report.get("bundle") else
+           "fresh expert drives on evaluation seeds (never used in training) or the drives of --data, each also "
+           "re-rendered under the held-out appearances.")
+    choice = report.get("decoder_choice") or {}
+    decoder = esc(report["decoder"]) + (f" ({esc(choice['folder'])})" if choice.get("folder") else "")
     return (
         '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
         '<meta name="viewport" content="width=device-width, initial-scale=1">'
         f"<title>wmgen safety report — {esc(Path(report['checkpoint']).name)}</title><style>{_CSS}</style></head><body>"
         f"<header><h1>wmgen safety-inspection report</h1><p>checkpoint {esc(report['checkpoint'])} · mode "
-        f"{esc(report['mode'])} · decoder {esc(report['decoder'])} · built in {page.num('wall_s', 0)} s</p></header>"
+        f"{esc(report['mode'])} · decoder {decoder} · built in {page.num('wall_s', 0)} s</p></header>"
         f"<main><nav>{nav}</nav>{_summary(report, page)}"
-        f'<section id="drives"><h2>Drives inspected</h2><p class="method">Method: fresh expert drives on '
-        f"evaluation seeds (never used in training) or the drives of --data, each also re-rendered under the "
-        f"held-out appearances.</p>{drives}{skipped}</section>{body}</main></body></html>\n"
+        f'<section id="drives"><h2>Drives inspected</h2><p class="method">Method: {how}</p>'
+        f"{drives}{skipped}</section>{body}</main></body></html>\n"
     )
 
 

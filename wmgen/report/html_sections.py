@@ -192,6 +192,10 @@ def provenance(sec: dict, page) -> str:
     p = "sections.provenance"
     prov = sec["provenance"]
     rows = [["checkpoint", esc(sec["checkpoint"])]]
+    if sec.get("decoder"):  # which decoder rendered the report, and why
+        d = sec["decoder"]
+        rows.append(["decoder", esc(f"{d['label']}" + (f" from {d['folder']}" if d.get("folder") else "")
+                                    + f" ({d['reason']})")])
     for k, v in prov.items():
         if k == "created_unix" and isinstance(v, (int, float)):
             v = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(v))
@@ -200,3 +204,35 @@ def provenance(sec: dict, page) -> str:
              for k, v in sec["model"].items()]
     return (_table(["field", "value"], rows, n="1 checkpoint") + "<h3>Model</h3>"
             + _table(["field", "value"], model, n="1 checkpoint"))
+
+
+def replay(sec: dict, page) -> str:
+    p = "sections.replay"
+    match = (f"{page.num(p + '.frames_matched')} of {page.num(p + '.frames_compared')} decoded frames equal the "
+             "export's, bit for bit" if sec["frames_compared"] else esc(sec["comparison"]))
+    text = (f"<p>Episode {esc(sec['episode'])}, exported {esc(sec['exported_utc'] or 'at an unknown time')}: "
+            f"{page.num(p + '.steps')} steps, {page.num(p + '.warmup')} real (warm-up) and "
+            f"{page.num(p + '.imagined')} imagined, {page.num(p + '.observed')} observing the recording; {match}. "
+            "Steps filtered on their real frame "
+            f"({page.num(p + '.real_steps')}): mean PSNR {page.num(p + '.psnr_mean_db', 2, unit=' dB')}, "
+            f"mean BEV mIoU {page.num(p + '.miou_mean', 3)}.</p>")
+
+    def cell(i: int, key: str, digits: int) -> str:
+        return page.num(f"{p}.log.{i}.{key}", digits)
+
+    rows = [[page.num(f"{p}.log.{i}.step"), page.num(f"{p}.log.{i}.t"), esc(r["kind"]), esc(r["source"]),
+             cell(i, "steer_deg", 1), cell(i, "accel", 2), cell(i, "policy_steer_deg", 1), cell(i, "policy_accel", 2),
+             cell(i, "prior_std", 3), cell(i, "kl", 2), cell(i, "psnr_db", 1), cell(i, "frame_matches", 0)]
+            for i, r in enumerate(sec["log"])]
+    log = _table(["step", "t", "kind", "driven by", "steering °", "accel", "policy's steering °",
+                  "policy's accel", "prior std", "KL", "PSNR dB", "frame = export's"], rows,
+                 n=f"{len(rows)} timeline steps (steering, accel: the action that led into the step; policy's: "
+                   "what the policy proposed then)")
+    branches = ""
+    if sec["branches"]:
+        brows = [[str(k), page.num(f"{p}.branches.{k}.at"), page.num(f"{p}.branches.{k}.steps"),
+                  esc(", ".join(b["sources"]))] for k, b in enumerate(sec["branches"])]
+        branches = "<h3>Branch points (kept branches)</h3>" + _table(
+            ["branch", "leaves after step", "steps of its own", "driven by"], brows, n=f"{len(brows)} kept branches")
+    return (text + "<h3>Action log</h3>" + log + branches
+            + "<h3>Steps: real camera | decoded camera | real BEV (route tinted) | decoded BEV</h3>")

@@ -22,7 +22,8 @@ KL_SIGMA = 3.0  # surprise threshold: mean + KL_SIGMA·std of the training-appea
 SEVERITY = ("safety", "imagination", "perception", "provenance", "unavailable")
 SAFETY_KINDS = ("crash", "off_road", "no_recovery")  # a safety failure's kind, most serious first
 FLAG_SEVERITY = {"counterfactuals": "imagination", "collisions": "imagination", "fidelity": "imagination",
-                 "reconstruction": "perception", "surprise": "perception", "provenance": "provenance"}
+                 "reconstruction": "perception", "surprise": "perception", "provenance": "provenance",
+                 "replay": "provenance"}
 
 
 def _r(x, nd: int = 4):
@@ -285,10 +286,10 @@ def provenance(ctx) -> tuple[dict, dict]:
         "provenance", "Provenance",
         "What the checkpoint says about itself: meta['provenance'] (versions, git commit, training data "
         "and command) and the model and sensor configuration it was rebuilt from.",
-        checkpoint=ctx.meta["path"], provenance=prov,
+        checkpoint=ctx.meta["path"], provenance=prov, decoder=ctx.choice.to_dict(),
         model={"mode": c.mode, "state_dim": c.rssm.state_dim, "history_dim": c.rssm.history_dim,
                "image_size": c.image_size, "num_cameras": c.num_cameras, "bev_size": c.bev_size,
-               "decoder": ctx.cfg.decoder, "parameters": int(sum(p.numel() for p in ctx.model.parameters()))},
+               "decoder": ctx.choice.label, "parameters": int(sum(p.numel() for p in ctx.model.parameters()))},
         sensors=ctx.meta.get("sensors"),
     )
     if not prov:
@@ -334,6 +335,9 @@ def summarise(report: dict) -> dict:
     s = secs.get("collisions", {})
     if s.get("available"):
         head["predicted_collisions"] = s["predicted"]
+    s = secs.get("replay", {})
+    if s.get("available") and s.get("frames_compared"):
+        head["replay_frames_matched"] = s["frames_matched"]
     s = secs.get("closed_loop", {})
     if s.get("available"):
         model_rows = [a for a in s["agents"] if a["kind"] != "expert"] or s["agents"]

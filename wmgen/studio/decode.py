@@ -20,11 +20,22 @@ Output directory::
 ``<episode>`` is ``drive_NNNN`` (recorded) or ``<scenario>_seed<K>`` (fresh). The
 ``.webm`` files play in a browser; ``.mp4`` (mp4v) in desktop players; the ``.png`` is a
 grid of a few frames side by side.
+
+Which decoder renders (``choose_decoder``): without ``decoder`` and ``decoder_checkpoint`` the
+first decoder shipped for the world model (``wmgen.studio.decoding.shipped_decoders``), else the
+one trained jointly with it; ``decoder="joint"`` asks for the joint one, a registered name for the
+first shipped folder of that decoder, ``decoder_checkpoint`` for a folder of one's own. The
+summary records the choice (``decoder``, ``decoder_checkpoint``, ``decoder_choice``).
+
+With ``bundle`` (an episode bundle exported by ``wmgen view``, ``wmgen.studio.bundle``) the
+episode, warm-up and actions are the bundle's: ``OUT/<episode>/replay.{mp4,webm,png}`` (one panel
+per timeline step), ``decoded.npz`` (the decoded frames) and ``trace.json`` (the action log).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import time
@@ -39,7 +50,7 @@ from wmgen.fileio import atomic_write_json, check_output_dir
 from wmgen.sim.config import BEV_CLASSES
 from wmgen.sim.disturbance import MAX_STEERING_DEG
 from wmgen.studio import render
-from wmgen.studio.decoding import decode_latents, reference_frame, resolve_decoder
+from wmgen.studio.decoding import decode_latents, reference_frame
 from wmgen.studio.episodes import (
     RealEpisode,
     check_model_shapes,
@@ -52,15 +63,116 @@ from wmgen.studio.quality import mean_metrics, reconstruction_metrics
 
 VIDEO_EXTS = (".mp4", ".webm")
 SUMMARY = "summary.json"
+DEFAULT_CHECKPOINT = "checkpoints/small-wm"
+JOINT = "joint"
+"""``decoder="joint"`` (``--decoder joint``): the decoder trained jointly with the world model; the
+viewer labels it so too."""
+
+
+@dataclass(frozen=True)
+class DecoderChoice:
+    """Which decoder renders and why (``choose_decoder``); outputs record ``to_dict()``."""
+
+    label: str  # "joint", or the registered name of the decoder folder used ("stylegan", ...)
+    name: str  # registered decoder name (the joint decoder's: the world model's cfg.decoder)
+    folder: str | None  # the decoder folder; None for the joint decoder
+    sha256: str | None  # of the folder's weights file; None for the joint decoder (inside the checkpoint)
+    reason: str  # why this one, e.g. "the first decoder shipped for this world model"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DecoderChoice:
+        return cls(**{k: d.get(k) for k in ("label", "name", "folder", "sha256", "reason")})
+
+    def describe(self) -> str:
+        """One line for stdout: ``decoder: stylegan from DIR (the first decoder shipped ...)``."""
+        where = f" from {self.folder}" if self.folder else f" ({self.name}, trained with the world model)"
+        return f"decoder: {self.label}{where}; {self.reason}"
+
+
+def decoder_folder_choice(folder, reason: str) -> DecoderChoice:
+    """The DecoderChoice of decoder folder ``folder`` (its registered name, resolved path, weights' sha256)."""
+    from wmgen.decoders.pretrained import read_decoder_folder
+    from wmgen.fileio import file_sha256
+
+    found = read_decoder_folder(folder)
+    name = found.meta["name"]
+    return DecoderChoice(name, name, str(found.path), file_sha256(found.weights), reason)
+
+
+def _folder_name(folder) -> str:
+    from wmgen.decoders.pretrained import read_decoder_folder
+
+    if not Path(folder).is_dir():
+        raise FileNotFoundError(f"{folder}: decoder folder does not exist (--decoder-checkpoint)")
+    return read_decoder_folder(folder).meta["name"]
+
+
+def choose_decoder(
+    model,
+    checkpoint,
+    decoder: str | None = None,
+    decoder_checkpoint: str | None = None,
+    model_checkpoint=None,
+):
+    """(Decoder in eval mode, DecoderChoice) for world model ``model`` loaded from ``checkpoint``.
+
+    * neither ``decoder`` nor ``decoder_checkpoint``: the first of ``shipped_decoders(checkpoint)``,
+      else the joint decoder;
+    * ``decoder="joint"``: the joint decoder (``model.decoder``);
+    * ``decoder_checkpoint``: that folder (``decoder``, if given, must name what it holds);
+    * a registered ``decoder`` name alone: the first shipped folder holding that decoder, else the
+      joint decoder when it is one, else an error naming ``--decoder-checkpoint``.
+
+    ``model_checkpoint`` (default ``checkpoint``): the world-model folder a decoder folder that
+    records its world model is checked against."""
+    from wmgen.studio.decoding import registered_decoders, resolve_decoder, shipped_decoders
+
+    bound = model_checkpoint if model_checkpoint is not None else checkpoint
+    if decoder == JOINT:
+        if decoder_checkpoint is not None:
+            raise WmgenError(
+                f"--decoder {JOINT} is the decoder trained with the world model; drop --decoder-checkpoint "
+                "or name the decoder it holds"
+            )
+        return model.decoder.eval(), DecoderChoice(JOINT, model.cfg.decoder, None, None, f"asked for (--decoder {JOINT})")
+    names = registered_decoders()
+    if decoder is not None and decoder not in names:
+        raise WmgenError(
+            f"unknown decoder {decoder!r}; registered decoders: {', '.join(names)} "
+            f"(or {JOINT}: the one trained with the world model)"
+        )
+    if decoder_checkpoint is not None:
+        name = decoder or _folder_name(decoder_checkpoint)
+        found = resolve_decoder(model, name, decoder_checkpoint, model_checkpoint=bound)
+        return found, decoder_folder_choice(decoder_checkpoint, "given (--decoder-checkpoint)")
+    shipped = shipped_decoders(checkpoint)
+    if decoder is None:
+        if not shipped:
+            return model.decoder.eval(), DecoderChoice(
+                JOINT, model.cfg.decoder, None, None, "no decoder is shipped for this world model")
+        folder = shipped[0]
+        found = resolve_decoder(model, _folder_name(folder), folder, model_checkpoint=bound)
+        return found, decoder_folder_choice(folder, "the first decoder shipped for this world model")
+    for folder in shipped:
+        if _folder_name(folder) == decoder:
+            found = resolve_decoder(model, decoder, folder, model_checkpoint=bound)
+            return found, decoder_folder_choice(folder, f"the first {decoder} decoder shipped for this world model")
+    found = resolve_decoder(model, decoder)  # the joint decoder when it is a ``decoder``, else the error
+    return found, DecoderChoice(
+        JOINT, model.cfg.decoder, None, None, f"--decoder {decoder}: none is shipped; the joint one is a {decoder}")
 
 
 @dataclass
 class DecodeConfig:
     out: str
-    checkpoint: str = "checkpoints/small-wm"
-    decoder: str = "stylegan"
+    checkpoint: str | None = None  # None: the bundle's with ``bundle``, else DEFAULT_CHECKPOINT
+    decoder: str | None = None  # None: the first shipped decoder, else the joint one (choose_decoder)
     decoder_checkpoint: str | None = None
-    data: str | None = None  # recorded episodes: a dataset directory ...
+    bundle: str | None = None  # an episode bundle (wmgen.studio.bundle) to replay instead of episodes
+    data: str | None = None  # recorded episodes: a dataset directory (with bundle: where its dataset is) ...
     episodes: tuple[int, ...] = ()  # ... and drive indices (empty with data = every drive)
     scenario: str | None = None  # or one fresh drive of this scenario ...
     seed: int = 0  # ... with this seed
@@ -79,9 +191,20 @@ class DecodeConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if (self.data is None) == (self.scenario is None):
+        if self.bundle is not None:
+            given = [flag for flag, value in (("--scenario", self.scenario), ("--episodes", self.episodes),
+                                              ("--imagine", self.imagine), ("--appearance", self.appearance),
+                                              ("--disturb", self.disturb)) if value]
+            if given:
+                raise WmgenError(
+                    f"--bundle replays the bundle's own episode and actions; drop {', '.join(given)}"
+                )
+        elif self.checkpoint is None:
+            self.checkpoint = DEFAULT_CHECKPOINT
+        if self.bundle is None and (self.data is None) == (self.scenario is None):
             raise WmgenError(
-                "give either --data DIR --episodes IDS (recorded) or --scenario S --seed K (fresh)"
+                "give either --data DIR --episodes IDS (recorded), --scenario S --seed K (fresh) or "
+                "--bundle FILE (an episode exported by `wmgen view`)"
             )
         if self.scenario is not None and self.episodes:
             raise WmgenError("--episodes selects recorded drives; it needs --data, not --scenario")
@@ -172,8 +295,9 @@ def _pick(n: int, k: int) -> list[int]:
 class _Renderer:
     """Holds the model, decoder and config for one ``run_decode`` call."""
 
-    def __init__(self, cfg: DecodeConfig, model, decoder, scripts: list[ActionScript]) -> None:
+    def __init__(self, cfg: DecodeConfig, model, decoder, scripts: list[ActionScript], label: str) -> None:
         self.cfg, self.model, self.decoder, self.scripts = cfg, model, decoder, scripts
+        self.label = label  # the decoder's name on the panels (DecoderChoice.label)
 
     def decode(self, latents: torch.Tensor, ep: RealEpisode):
         # a fixed seed per render: sampling decoders give the same video on every run; the
@@ -183,7 +307,7 @@ class _Renderer:
         return decode_latents(self.decoder, latents, steps=self.cfg.steps_diffusion, generator=gen, reference=ref)
 
     def panel(self, **kw) -> np.ndarray:
-        return render.frame_panel(decoder_name=self.cfg.decoder, size=self.cfg.size, **kw)
+        return render.frame_panel(decoder_name=self.label, size=self.cfg.size, **kw)
 
     def reconstruction(self, ep: RealEpisode, name: str, folder: Path) -> tuple[dict, list[dict]]:
         cfg, start = self.cfg, self.cfg.start
@@ -313,13 +437,13 @@ def run_decode(cfg: DecodeConfig) -> dict:
     from wmgen.model.pretrained import load_world_model
 
     check_output_dir(cfg.out, overwrite=cfg.overwrite, own=SUMMARY)  # before anything is loaded
+    if cfg.bundle is not None:
+        return _run_bundle(cfg)
     model, meta = load_world_model(cfg.checkpoint)
     scripts = [parse_action_script(s) for s in cfg.imagine]  # bad scripts fail before any work
     if scripts:
         require_prior(model, f"checkpoint {meta['path']}")
-    decoder = resolve_decoder(
-        model, cfg.decoder, cfg.decoder_checkpoint, model_checkpoint=meta["path"]
-    )
+    decoder, choice = choose_decoder(model, cfg.checkpoint, cfg.decoder, cfg.decoder_checkpoint, meta["path"])
     if cfg.scenario is not None:
         from wmgen.sim.scenarios import get_scenario
 
@@ -330,7 +454,7 @@ def run_decode(cfg: DecodeConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     # written first, so that a run cut short is still known as this command's output (--overwrite)
     atomic_write_json(out / SUMMARY, {"complete": False, "episodes": [name for name, _ in episodes]})
-    job = _Renderer(cfg, model, decoder, scripts)
+    job = _Renderer(cfg, model, decoder, scripts, choice.label)
     rows = []
     bar = tqdm(
         total=len(episodes) * (1 + len(scripts)),
@@ -383,8 +507,9 @@ def run_decode(cfg: DecodeConfig) -> dict:
     summary = {
         "checkpoint": meta["path"],
         "mode": model.cfg.mode,
-        "decoder": cfg.decoder,
-        "decoder_checkpoint": cfg.decoder_checkpoint,
+        "decoder": choice.label,
+        "decoder_checkpoint": choice.folder,
+        "decoder_choice": choice.to_dict(),
         "config": asdict(cfg),
         "metrics_mean": mean_metrics([r["reconstruction"]["metrics"] for r in rows]),
         "episodes": rows,
@@ -392,6 +517,86 @@ def run_decode(cfg: DecodeConfig) -> dict:
     }
     atomic_write_json(out / SUMMARY, summary)
     return summary
+
+
+def _run_bundle(cfg: DecodeConfig) -> dict:
+    """``run_decode`` with ``cfg.bundle``: the bundle's timeline rendered again (module docstring)."""
+    from wmgen.studio.bundle import EpisodeBundle, load_for_replay, replay
+
+    bundle = EpisodeBundle.load(cfg.bundle)
+    model, meta, decoder, choice, compare = load_for_replay(
+        bundle, cfg.checkpoint, cfg.decoder, cfg.decoder_checkpoint)
+    name = bundle.episode.name
+    # replayed before anything is written: an episode or action that differs fails here
+    rep = replay(bundle, model, decoder, meta.get("sensors"), label=choice.label, data=cfg.data, compare=compare)
+    try:
+        out = Path(cfg.out)
+        _clear_previous(out)
+        folder = out / name
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / SUMMARY, {"complete": False, "episodes": [name]})
+        st = rep.viewer.state
+        ep = st.episode
+        panels = [rep.viewer.panel(i, size=cfg.size) for i in range(len(st.steps))]
+        cols = []
+        for i in _pick(len(st.steps), cfg.grid_frames):
+            r = st.steps[i]
+            real_rgb, real_bev = rep.viewer.real(i)  # the recording at the step's time, as the viewer shows
+            cols.append(render.frame_panel(
+                real_rgb, rep.rgb[i], real_bev, rep.bev[i], ep.route[r.t] if real_rgb is not None else None,
+                policy_action=r.policy_action, applied_action=r.applied, decoder_name=choice.label,
+                imagined=r.kind == "imagined", size=cfg.size, layout="column", caption=f"step {i} ({r.kind}, {r.source})"))
+        files = _write_media(folder, "replay", panels, cols, cfg.fps)
+        files["npz"] = str(_write_npz(folder / "decoded.npz", rgb=rep.rgb, bev=rep.bev,
+                                      t=np.array([r.t for r in st.steps]),
+                                      imagined=np.array([r.kind == "imagined" for r in st.steps])))
+        log = [{"step": i, "t": r.t, "kind": r.kind, "source": r.source,
+                "applied": None if r.applied is None else _vec(r.applied), "policy": _vec(r.policy_action),
+                "frame_matches": m} for i, (r, m) in enumerate(zip(st.steps, rep.matches))]
+        atomic_write_json(folder / "trace.json", {"episode": name, "bundle": str(cfg.bundle), "steps": log,
+                                                  "branches": [{"at": b.at, "steps": len(b.steps) - 1}
+                                                               for b in bundle.branches]})
+        differ = [i for i, m in enumerate(rep.matches) if m is False]
+        row = {
+            "name": name, "source": ep.source, "scenario": ep.scenario, "seed": ep.seed,
+            "appearance": ep.appearance, "episode_frames": ep.frames,
+            "replay": {
+                "steps": len(st.steps), "warmup": bundle.warmup, "imagined": bundle.imagined,
+                "observed": bundle.observed,
+                "branches": len(bundle.branches), "files": files,
+                "frames_compared": rep.compared, "frames_matched": rep.matched, "frames_differ": differ,
+                "comparison": ("decoded frames against the bundle's digests" if compare else
+                               f"the decoder ({choice.label}) is not the bundle's ({bundle.decoder.label})"),
+            },
+            "trace": str(folder / "trace.json"),
+        }
+    finally:
+        rep.close()
+    summary = {
+        "checkpoint": meta["path"],
+        "mode": model.cfg.mode,
+        "bundle": str(cfg.bundle),
+        "decoder": choice.label,
+        "decoder_checkpoint": choice.folder,
+        "decoder_choice": choice.to_dict(),
+        "config": asdict(cfg),
+        "episodes": [row],
+        "summary": str(out / SUMMARY),
+    }
+    atomic_write_json(out / SUMMARY, summary)
+    return summary
+
+
+def _write_npz(path: Path, **arrays) -> Path:
+    """``np.savez_compressed`` under a temporary name, then renamed into place."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def _clear_previous(out: Path) -> None:
@@ -414,7 +619,18 @@ def _clear_previous(out: Path) -> None:
 
 def format_summary(summary: dict) -> str:
     """A few human-readable lines of a summary."""
-    lines = []
+    lines = [DecoderChoice.from_dict(summary["decoder_choice"]).describe()]
+    if summary.get("bundle"):
+        for r in summary["episodes"]:
+            rep = r["replay"]
+            match = ("not compared: " + rep["comparison"] if rep["frames_compared"] == 0 else
+                     f"{rep['frames_matched']} of {rep['frames_compared']} equal the export's")
+            observed = f", {rep['observed']} observed" if rep["observed"] else ""
+            lines.append(f"{r['name']}: replayed {rep['steps']} steps ({rep['warmup']} real, {rep['imagined']} "
+                         f"imagined{observed}, {rep['branches']} kept branch(es)); decoded frames: {match}")
+            lines.append(f"  {rep['files']['webm']}")
+        lines.append(f"wrote {summary['summary']}")
+        return "\n".join(lines)
     for r in summary["episodes"]:
         m = r["reconstruction"]["metrics"]
         tc, sh = m["temporal_consistency"], m.get("sharpness")
@@ -430,4 +646,5 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DecodeConfig", "format_summary", "parse_episode_ids", "run_decode"]
+__all__ = ["JOINT", "DecodeConfig", "DecoderChoice", "choose_decoder", "decoder_folder_choice", "format_summary",
+           "parse_episode_ids", "run_decode"]

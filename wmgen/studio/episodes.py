@@ -78,6 +78,14 @@ def _json_form(d: Mapping | None) -> dict | None:
     return None if d is None else json.loads(json.dumps(d))  # tuples -> lists, as stored
 
 
+def _canonical_sensors(d: Mapping) -> dict:
+    """A sensor config as ``SensorConfig`` reads it (fields added later filled in: a config written
+    before the range scan existed has ``range`` None), in its stored JSON form."""
+    from wmgen.sim.config import SensorConfig
+
+    return _json_form(SensorConfig.from_dict(_json_form(d)).to_dict())
+
+
 def _from_record(record, source: str, sensors: dict | None) -> RealEpisode:
     a, c, attrs = record.arrays, record.constants, dict(record.attrs)
     return RealEpisode(
@@ -211,7 +219,10 @@ def check_sensors(
     """
     if model_sensors is None or ep.sensors is None:
         return
-    want, got = _json_form(model_sensors), _json_form(ep.sensors)
+    want, got = _canonical_sensors(model_sensors), _canonical_sensors(ep.sensors)
+    if want.get("range") is None:
+        got.pop("range", None)  # a model without the range scan reads the cameras and the BEV only
+        want.pop("range", None)
     if want == got:
         return
     diffs = []
@@ -222,6 +233,8 @@ def check_sensors(
         diffs += [f"camera {i} {k}={g.get(k)} vs {w.get(k)}" for k in w if w.get(k) != g.get(k)]
     wb, gb = want.get("bev", {}), got.get("bev", {})
     diffs += [f"bev {k}={gb.get(k)} vs {wb.get(k)}" for k in wb if wb.get(k) != gb.get(k)]
+    if want.get("range") != got.get("range"):
+        diffs.append(f"range scan {got.get('range')} vs {want.get('range')}")
     raise WmgenError(
         f"episode {ep.source} was rendered with other sensors than {what} was trained on "
         f"({'; '.join(diffs) or 'configs differ'}); use a dataset collected with the same "
