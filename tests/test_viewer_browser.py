@@ -159,6 +159,18 @@ def test_viewer_in_chromium(tiny_checkpoint, tiny_dataset, tmp_path):
         assert len(written) == 1 and written[0].stat().st_size > 0
         assert written[0].name in one.inner_text("body")
 
+    # the export's bundle, written beside the video, replays the page's timeline frame for frame
+    import json
+
+    from wmgen.cli import main
+
+    (bundle,) = [p for p in (tmp_path / "exports").iterdir() if p.name.endswith(".bundle.json")]
+    out = tmp_path / "replay"
+    assert main(["decode", "--bundle", str(bundle), "--out", str(out), "--quiet"]) == 0
+    (row,) = json.loads((out / "summary.json").read_text())["episodes"]
+    rep = row["replay"]
+    assert rep["frames_compared"] == rep["frames_matched"] > 0 and rep["frames_differ"] == []
+
 
 def _tile_spread(page, src: str, tile: int, tiles: int) -> float:
     """Standard deviation of the grey levels of tile ``tile`` (of ``tiles`` side by side) of an
