@@ -503,8 +503,9 @@ def write_browser_results(result: dict, out: Path) -> None:
         f"Regenerate: `{result['command']}`",
         "",
     ]
-    text = "\n".join(lines)
-    out.with_suffix(".md").write_text(text)
+    from wmgen.fileio import atomic_write_text
+
+    atomic_write_text(out.with_suffix(".md"), "\n".join(lines))
 
 
 def main(argv=None) -> int:

@@ -505,11 +505,7 @@ def run_decode(cfg: DecodeConfig) -> dict:
     finally:
         bar.close()
     summary = {
-        "checkpoint": meta["path"],
-        "mode": model.cfg.mode,
-        "decoder": choice.label,
-        "decoder_checkpoint": choice.folder,
-        "decoder_choice": choice.to_dict(),
+        **_summary_head(meta, model, choice),
         "config": asdict(cfg),
         "metrics_mean": mean_metrics([r["reconstruction"]["metrics"] for r in rows]),
         "episodes": rows,
@@ -517,6 +513,12 @@ def run_decode(cfg: DecodeConfig) -> dict:
     }
     atomic_write_json(out / SUMMARY, summary)
     return summary
+
+
+def _summary_head(meta: dict, model, choice: DecoderChoice) -> dict:
+    """What every summary.json opens with: the checkpoint and the decoder that rendered."""
+    return {"checkpoint": meta["path"], "mode": model.cfg.mode, "decoder": choice.label,
+            "decoder_checkpoint": choice.folder, "decoder_choice": choice.to_dict()}
 
 
 def _run_bundle(cfg: DecodeConfig) -> dict:
@@ -573,12 +575,8 @@ def _run_bundle(cfg: DecodeConfig) -> dict:
     finally:
         rep.close()
     summary = {
-        "checkpoint": meta["path"],
-        "mode": model.cfg.mode,
+        **_summary_head(meta, model, choice),
         "bundle": str(cfg.bundle),
-        "decoder": choice.label,
-        "decoder_checkpoint": choice.folder,
-        "decoder_choice": choice.to_dict(),
         "config": asdict(cfg),
         "episodes": [row],
         "summary": str(out / SUMMARY),
