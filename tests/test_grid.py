@@ -320,13 +320,14 @@ def test_the_small_bev_preset_is_the_shipped_grid_models_config():
         pytest.skip(f"{path} is not in this checkout")
     saved = json.loads(path.read_text())
     shipped = WorldModelConfig.from_dict(saved["model"])
-    # the shipped model predates the route-reading policy: checkpoints/README.md trains it with
-    # `--set grid.policy_route=false`
+    # the shipped model predates the route-reading policy and the ego-free posterior:
+    # checkpoints/README.md trains it with `--set grid.policy_route=false grid.posterior_ego=true`
     preset = model_preset("small-bev", SensorConfig.from_dict(saved["sensors"]))
     assert preset.grid.policy_route and not shipped.grid.policy_route
+    assert not preset.grid.posterior_ego and shipped.grid.posterior_ego
     from dataclasses import replace
 
-    assert replace(preset, grid=replace(preset.grid, policy_route=False)) == shipped
+    assert replace(preset, grid=replace(preset.grid, policy_route=False, posterior_ego=True)) == shipped
 
 
 def test_the_route_raster_moves_with_the_ego():

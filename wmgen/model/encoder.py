@@ -136,14 +136,16 @@ class PerceptionEncoder(nn.Module):
 
     def context(
         self, route: torch.Tensor, speed: torch.Tensor, ego_motion: torch.Tensor,
-        extra: torch.Tensor | None = None,
+        extra: torch.Tensor | None = None, ego: bool = True,
     ) -> torch.Tensor:
-        """Route, speed, ego-motion (and GPS/IMU) embeddings: (B, T, ...) → (B, T, obs_dim)."""
+        """Route, speed, ego-motion (and GPS/IMU) embeddings: (B, T, ...) → (B, T, obs_dim);
+        ``ego=False``: the route's (and GPS/IMU's) alone."""
         b, t = route.shape[:2]
         r = F.adaptive_avg_pool2d(route.reshape(b * t, 1, *route.shape[-2:]), self.route_grid)
         out = self.route_mlp(r.reshape(b, t, -1))
-        out = out + self.speed_mlp(speed / SPEED_SCALE)
-        out = out + self.motion_mlp(ego_motion / self.motion_scale)
+        if ego:
+            out = out + self.speed_mlp(speed / SPEED_SCALE)
+            out = out + self.motion_mlp(ego_motion / self.motion_scale)
         if self.extra_mlp is not None:
             if extra is None:
                 raise ValueError(f"encoder.extra_dim = {self.cfg.extra_dim} but no GPS/IMU vector was given")

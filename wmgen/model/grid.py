@@ -52,6 +52,11 @@ class GridConfig:
     # the policy also reads the route raster (full BEV resolution): lane-keeping needs the ego's
     # offset from the route to well under a cell; imagination moves the raster with the ego
     policy_route: bool = False
+    # the posterior reads the ego's previous action, speed and ego-motion (the paper's inputs). Off,
+    # they stay out of s_t: the policy then cannot read the expert's previous action back from its
+    # state and copy it (open loop that explains 80 % of the acceleration; closed loop the copy is
+    # of its own action, and it never brakes); the prior still reads them, and the policy the speed
+    posterior_ego: bool = True
 
     def __post_init__(self) -> None:
         if self.cell_m <= 0:

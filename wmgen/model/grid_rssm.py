@@ -168,7 +168,8 @@ class GridEncoder(nn.Module):
             first = pe.frame_tokens(batch["prev_rgb"][:, None], batch["intrinsics"], batch["extrinsics"])
         prev = torch.cat([first, tokens[:, :-1]], dim=1)
         scene = pe.scene_vector(tokens.flatten(0, 1), prev.flatten(0, 1)).reshape(b, t, -1)
-        scene = scene + pe.context(route, speed, batch["ego_motion"], extra=batch.get("extra"))
+        scene = scene + pe.context(route, speed, batch["ego_motion"], extra=batch.get("extra"),
+                                   ego=self.cfg.posterior_ego)
         ncam = rgb.shape[2]
         patches = tokens.reshape(b, t, ncam, -1, tokens.shape[-1])[:, :, :, 1:]  # drop the class token
         parts = [self.lift(rgb, patches, batch["intrinsics"], batch["extrinsics"])]
@@ -246,7 +247,8 @@ class GridRSSM(nn.Module):
         self.cfg = cfg
         self.geometry = GridGeometry(cfg)
         cs, ch, hid = cfg.state_channels, cfg.history_channels, cfg.hidden_channels
-        self.posterior_head = ConvGaussianHead(obs_channels + ch + 3, hid, cs, min_std, scene_dim, init_std)
+        ego = 3 if cfg.posterior_ego else 0  # a*_{t-1} and v_t, broadcast
+        self.posterior_head = ConvGaussianHead(obs_channels + ch + ego, hid, cs, min_std, scene_dim, init_std)
         self.prior_head = ConvGaussianHead(ch + 3 + 2, hid, cs, min_std, 0, init_std)
         self.gru = ConvGRU(cs, ch)
         self.register_buffer("coords", self.geometry.coordinates()[None], persistent=False)
@@ -266,10 +268,13 @@ class GridRSSM(nn.Module):
         return flat(self.gru(unflat(s, c.state_channels, c), unflat(h, c.history_channels, c)))
 
     def posterior(self, obs: GridObservation, h: torch.Tensor, action: torch.Tensor) -> Gaussian:
-        """q(s_t | L_t, H̃_t, a*_{t-1}, v_t, o_t); ``obs`` one time step (N, ...)."""
+        """q(s_t | L_t, H̃_t, a*_{t-1}, v_t, o_t) (without ``grid.posterior_ego``: q(s_t | L_t, H̃_t,
+        o_t), and ``action`` is not read); ``obs`` one time step (N, ...)."""
         c = self.cfg
-        x = torch.cat([obs.lifted, unflat(h, c.history_channels, c), self._broadcast(action, obs.speed)], 1)
-        return self.posterior_head(x, obs.scene)
+        parts = [obs.lifted, unflat(h, c.history_channels, c)]
+        if c.posterior_ego:
+            parts.append(self._broadcast(action, obs.speed))
+        return self.posterior_head(torch.cat(parts, 1), obs.scene)
 
     def prior(self, h: torch.Tensor, action: torch.Tensor, speed: torch.Tensor, frozen: bool = False) -> Gaussian:
         """p(s_t | H̄_t, a_{t-1}, v_t): H̄_t already moved by the bicycle of a_{t-1}. ``frozen``:

@@ -75,11 +75,12 @@ _GRID_LOSS = LossConfig(decode_frames=4, action_weight=10.0, kl_weight=1.0, kl_d
 MODEL_PRESETS["tiny-bev"] = replace(
     MODEL_PRESETS["tiny"], latent="bev", loss=_GRID_LOSS, rssm=replace(MODEL_PRESETS["tiny"].rssm, init_std=0.2),
     grid=GridConfig(cell_m=4.0, ahead_m=32.0, behind_m=8.0, side_m=16.0, state_channels=4, history_channels=8,
-                    hidden_channels=8, feature_channels=8, heights=(0.5, 1.5), policy_channels=4, policy_route=True),
+                    hidden_channels=8, feature_channels=8, heights=(0.5, 1.5), policy_channels=4, policy_route=True,
+                    posterior_ego=False),
     decoder_config={"style_dim": 32, "base_channels": 32, "min_channels": 16, "grid_channels": 8},
 )
 MODEL_PRESETS["small-bev"] = replace(
-    MODEL_PRESETS["small"], latent="bev", grid=GridConfig(policy_route=True), loss=_GRID_LOSS,
+    MODEL_PRESETS["small"], latent="bev", grid=GridConfig(policy_route=True, posterior_ego=False), loss=_GRID_LOSS,
     rssm=replace(MODEL_PRESETS["small"].rssm, init_std=0.2),
     decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16, "grid_channels": 32,
                     "skip": True, "equalized_lr": False, "data_prior": True, "appearance_dim": 8},

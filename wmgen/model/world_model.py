@@ -166,7 +166,7 @@ OPTIONAL_FIELDS = frozenset({
     "encoder.scene_queries", "rssm.init_std", "loss.policy_kl_grad", "loss.history_kl_grad",
     "loss.kl_applied", "loss.recover_weight", "loss.recover_horizon", "loss.recover_push",
     "loss.recover_push_frames", "latent", "grid", "bev_resolution", "bev_ego_row", "cameras",
-    "range_beams", "range_max_m", "grid.policy_route",
+    "range_beams", "range_max_m", "grid.policy_route", "grid.posterior_ego",
 })
 """Fields added after the first checkpoints were written: when a config.json lacks one, its
 default reproduces what that older wmgen did. Any other missing field is an error."""
