@@ -365,3 +365,34 @@ def test_a_route_reading_grid_policy_carries_the_route_through_imagination():
         no_route = replace(r.final, route=None)
         with pytest.raises(ValueError, match="route raster"):
             model.imagine(no_route, 2)
+
+
+@pytest.mark.parametrize("posterior_ego", [False, True])
+def test_an_ego_free_posterior_keeps_the_previous_action_out_of_the_policys_input(posterior_ego):
+    """Without ``grid.posterior_ego`` the state the policy reads does not depend on the previous
+    actions (it cannot copy the expert's last action); the prior still does. With it, it does."""
+    from dataclasses import replace
+
+    cfg = model_preset("tiny-bev", SENSOR_PRESETS["tiny"])
+    assert not cfg.grid.posterior_ego  # the grid presets' default
+    torch.manual_seed(0)
+    model = WorldModel(replace(cfg, grid=replace(cfg.grid, posterior_ego=posterior_ego))).eval()
+    batch = _batch(model)
+    obs = model.encode(batch)
+    with torch.no_grad():
+        a = model.observe(obs, batch["applied_action"], sample=False)
+        b = model.observe(obs, torch.zeros_like(batch["applied_action"]), sample=False)
+        # the speed, and the ego-motion beyond the planar part that warps the history, reach the
+        # posterior only through the ego's embeddings
+        motion = batch["ego_motion"].clone()
+        motion[..., 2:5] = 0.05
+        fast = dict(batch, speed=batch["speed"] * 1.5, ego_motion=motion)
+        c = model.observe(model.encode(fast), batch["applied_action"], sample=False)
+    same_state = torch.equal(a.states, b.states) and torch.equal(a.actions, b.actions)
+    assert same_state is not posterior_ego
+    assert torch.allclose(a.states, c.states, atol=1e-6) is not posterior_ego
+    # the world model still reads the action: its prior (which, observing, reads the policy's)
+    h, speed = a.final.history, a.final.speed
+    with torch.no_grad():
+        left, right = (model.prior_step(h, torch.tensor([[k, 0.0]]).expand(2, 2), speed)[0] for k in (0.5, -0.5))
+    assert not torch.allclose(left.mean, right.mean)

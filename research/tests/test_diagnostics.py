@@ -193,3 +193,47 @@ def test_camera_to_bev_trains_and_scores(tiny_dataset, tmp_path):
     assert 0 < m["bev_miou"] <= 1 and 0 <= m["bev_miou_in_view"] <= 1 and m["frames"] == 60
     assert math.isfinite(r["log"][-1]["loss"]) and r["parameters"] > 0
     assert "IoU vehicle in view" in out.with_suffix(".md").read_text()
+
+
+def test_copycat_probe_reports_each_variant_of_the_previous_actions(tiny_checkpoint, tiny_dataset, tmp_path):
+    out = tmp_path / "copycat.json"
+    rc = _load("copycat").main([str(tiny_checkpoint), "--data", str(tiny_dataset), "--window", "8",
+                                "--warmup", "2", "--out", str(out)])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    (r,) = doc["results"]
+    assert r["layout"] == "vector" and r["posterior_ego"] and r["frames"] == 6 * r["windows"] > 0
+    assert set(r["variants"]) == {"recorded", "zero", "shuffled"}
+    for v in r["variants"].values():
+        assert all(math.isfinite(x) and -1.0 <= x <= 1.0 for k, x in v.items() if k.endswith("corr"))
+    # the vector layout's posterior reads the previous action: replacing it moves the policy's action
+    assert r["variants"]["recorded"]["acceleration_l1"] != r["variants"]["zero"]["acceleration_l1"]
+
+
+def test_action_cue_fits_the_expert_acceleration_from_the_scan(tiny_dataset, tmp_path):
+    out = tmp_path / "cue.json"
+    assert _load("action_cue").main(["--train", str(tiny_dataset), "--test", str(tiny_dataset), "--sector", "2",
+                                     "--steps", "50", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["train_frames"] == r["test_frames"] > 0 and set(r["per_scenario"]) == {"highway", "racetrack"}
+    assert -1.0 <= r["acceleration_corr"] <= 1.0
+
+
+def test_policy_head_writes_a_checkpoint_that_drives_with_the_fresh_policy(tiny_checkpoint, tiny_dataset, tmp_path):
+    import torch
+    from wmgen.model.pretrained import load_world_model
+
+    out = tmp_path / "fresh"
+    mod = _load("policy_head")
+    assert mod.main([str(tiny_checkpoint), "--train", str(tiny_dataset), "--test", str(tiny_dataset),
+                     "--windows", "2", "--window", "8", "--test-window", "8", "--steps", "20", "--out", str(out)]) == 0
+    r = json.loads((out / "policy_head.json").read_text())
+    assert {"trained_policy", "fresh_policy"} <= set(r)
+    fresh, _ = load_world_model(out)
+    old, _ = load_world_model(tiny_checkpoint)
+    # the world model is unchanged, the policy is the fresh one
+    a, b = fresh.state_dict(), old.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("policy."))
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("policy."))
+    with pytest.raises(SystemExit):  # an existing folder is refused
+        mod.main([str(tiny_checkpoint), "--train", str(tiny_dataset), "--test", str(tiny_dataset), "--out", str(out)])
