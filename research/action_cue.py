@@ -21,6 +21,7 @@ import h5py
 import numpy as np
 import torch
 
+from wmgen.data.format import drive_key
 from wmgen.data.manifest import Manifest
 from wmgen.fileio import atomic_write_json
 
@@ -35,7 +36,7 @@ def frames(root: str, sector: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         entry = manifest.shards[k]
         with h5py.File(Path(root) / entry["file"], "r") as f:
             for d in entry["drives"]:
-                g = f["drives"][f"{d['index']:06d}"]
+                g = f["drives"][drive_key(d["index"])]
                 if "range" not in g:
                     raise SystemExit(f"{root}: drive {d['index']} has no range scan; collect with the `small` preset")
                 beams = g["range"].shape[1]

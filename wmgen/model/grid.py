@@ -54,8 +54,8 @@ class GridConfig:
     policy_route: bool = False
     # the posterior reads the ego's previous action, speed and ego-motion (the paper's inputs). Off,
     # they stay out of s_t: the policy then cannot read the expert's previous action back from its
-    # state and copy it (open loop that explains 80 % of the acceleration; closed loop the copy is
-    # of its own action, and it never brakes); the prior still reads them, and the policy the speed
+    # state and copy it (open loop the copy carried most of the acceleration fit, closed loop it is
+    # a copy of its own action and it never brakes); the prior still reads them, the policy the speed
     posterior_ego: bool = True
 
     def __post_init__(self) -> None:
