@@ -214,3 +214,21 @@ def test_drive_error_names_the_drive_and_keeps_finished_shards(tmp_path, workers
     assert not (out / "shard_000001.h5").exists() and not list(out.glob("*.tmp"))
     manifest = Manifest.load(out)
     assert 1 not in manifest.shards and manifest.shards.get(0, {}).get("sha256") == reference[0]
+
+
+def test_range_m_sets_the_scans_reach_and_is_kept_in_the_manifest(tmp_path):
+    from wmgen.data.dataset import EpisodeWindowDataset
+
+    out = tmp_path / "ds"
+    cfg = CollectConfig(out=str(out), preset="tiny", scenarios=("highway",), episodes=1, steps=8, workers=0,
+                        range_m=20)
+    manifest = collect(cfg, progress=False)
+    assert manifest.sensor_config["range"]["max_range_m"] == 20.0
+    assert manifest.collect_args["range_m"] == 20.0
+    scan = EpisodeWindowDataset(out, window=8)[0]["range"]
+    assert float(scan.max()) <= 20.0 and bool((scan == 20.0).any())  # nothing returns beyond the reach
+    with pytest.raises(DatasetError, match="range_m"):  # a resume keeps the reach it started with
+        collect(CollectConfig(**{**cfg.__dict__, "range_m": 30, "resume": True}), progress=False)
+    with pytest.raises(ValueError, match="range_m"):
+        CollectConfig(out="x", range_m=-1)
+    assert "range_m" not in CollectConfig(out="x").dataset_args()  # older manifests still resume

@@ -13,6 +13,11 @@ TRAIN_PRESETS: dict[str, dict] = {
 TRAIN_PRESETS["tiny-bev"] = TRAIN_PRESETS["tiny"]
 TRAIN_PRESETS["small-bev"] = {**TRAIN_PRESETS["small"], "steps": 2000}
 
+# the policy stage's defaults, whatever the preset: only the policy learns, from longer windows
+# (histories closer to a closed-loop drive's), with a lower rate
+POLICY_STAGE = {"batch_size": 4, "lr": 3e-4, "steps": 1500, "checkpoint_every": 250, "window": 24}
+STAGES = ("joint", "policy")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -23,7 +28,7 @@ class TrainConfig:
     steps: int | None = None  # optimizer steps; None = the preset's
     batch_size: int | None = None  # episodes per step (per process under DDP); None = the preset's
     lr: float | None = None  # peak learning rate of the 1cycle schedule; None = the preset's
-    window: int = 12  # frames per training episode (the paper: 12 at 10 Hz)
+    window: int | None = None  # frames per training episode; None = 12 (the paper: 12 at 10 Hz), policy stage 24
     stride: int = 2  # frames between window starts within a drive (overlapping windows)
     weight_decay: float = 0.01
     grad_clip: float = 1.0  # max global gradient norm
@@ -39,13 +44,25 @@ class TrainConfig:
     rerun: str | None = None  # write reconstructions to this .rrd at every checkpoint
     model_overrides: dict = field(default_factory=dict)  # WorldModelConfig fields, e.g. {"switch_prob": 0.3}
     progress: bool = True
+    # "joint": the whole model (the paper); "policy": only the policy, on the frozen model in
+    # ``init`` (its encoder, posterior, history, prior and decoders unchanged)
+    stage: str = "joint"
+    init: str | None = None  # the world-model folder the policy stage starts from
+    fresh_policy: bool = True  # policy stage: a newly initialised policy, not the one in ``init``
 
     def __post_init__(self) -> None:
         if self.preset not in TRAIN_PRESETS:
             raise ValueError(f"train.preset must be one of {list(TRAIN_PRESETS)}, got {self.preset!r}")
         if self.mode not in ("wm", "bc"):
             raise ValueError(f"train.mode must be 'wm' or 'bc', got {self.mode!r}")
-        if self.window < 2:
+        if self.stage not in STAGES:
+            raise ValueError(f"train.stage must be one of {list(STAGES)}, got {self.stage!r}")
+        if self.stage == "policy" and not self.init:
+            raise ValueError("train.stage 'policy' trains the policy of a trained model: give train.init "
+                             "(--init RUN, a run, step or save_pretrained folder)")
+        if self.stage == "joint" and self.init:
+            raise ValueError("train.init is read by the policy stage only: give --stage policy, or drop --init")
+        if self.window is not None and self.window < 2:
             raise ValueError(f"train.window must be >= 2 frames, got {self.window}")
         for name in ("steps", "batch_size", "checkpoint_every"):
             v = getattr(self, name)
@@ -62,8 +79,8 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """Fill the preset's defaults into fields left as None."""
-        p = TRAIN_PRESETS[self.preset]
-        kw = {k: p[k] for k in ("steps", "batch_size", "lr", "checkpoint_every") if getattr(self, k) is None}
+        p = POLICY_STAGE if self.stage == "policy" else {**TRAIN_PRESETS[self.preset], "window": 12}
+        kw = {k: p[k] for k in ("steps", "batch_size", "lr", "checkpoint_every", "window") if getattr(self, k) is None}
         return type(self)(**{**asdict(self), **kw}) if kw else self
 
     def to_dict(self) -> dict:

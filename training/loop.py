@@ -1,5 +1,6 @@
 """``wmgen train``: the joint ELBO (or BC) over 12-frame episodes, AdamW + 1cycle, gradient
-clipping, bfloat16 autocast on CUDA, DDP (``wmgen.training.distributed``).
+clipping, bfloat16 autocast on CUDA, DDP (``wmgen.training.distributed``); ``--stage policy``:
+the policy alone, on a trained model held fixed.
 
 The run folder, exact resume, atomic checkpoints, metrics and summary are the training
 skeleton's (``wmgen.training.skeleton``); this module supplies the world model's step. Each
@@ -8,6 +9,7 @@ step folder is a world-model folder (``WorldModel.save_pretrained``) plus the tr
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -124,17 +126,87 @@ class WorldModelStep(TrainingStep):
             self.recon_log.close()
 
 
+class PolicyStep(TrainingStep):
+    """``wmgen train --stage policy``'s step: ``WorldModel.policy_loss`` with every weight but the
+    policy's frozen at those of ``cfg.init``. A step folder is a whole world-model folder (the
+    frozen parts copied), so ``wmgen eval`` and the studio read it as any other."""
+
+    def __init__(self, cfg: TrainConfig, init, sensors: dict, device: torch.device,
+                 dist: DistributedContext, resume_from: Path | None) -> None:
+        from safetensors.torch import load_file
+
+        model = init.to(device)
+        if resume_from is not None:
+            model.load_state_dict(load_file(str(resume_from / "model.safetensors"), device=str(device)))
+        elif cfg.fresh_policy:  # torch's default initialisation, from the run's seed
+            for m in model.policy.modules():
+                if m is not model.policy and hasattr(m, "reset_parameters"):
+                    m.reset_parameters()
+        for p in model.parameters():
+            p.requires_grad_(False)
+        self.params = list(model.policy.parameters())
+        for p in self.params:
+            p.requires_grad_(True)
+        self.optimizer = torch.optim.AdamW(self.params, lr=cfg.lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, one_cycle(cfg.steps, cfg.pct_start))
+        self.grad_clip, self.model = cfg.grad_clip, model.eval()
+        self.sensors = sensors
+        self.provenance = {**provenance(cfg.data), "policy_stage_of": str(cfg.init)}
+
+    def loss(self, step: Step):
+        return self.model.policy_loss(step.batch, generator=step.generator)
+
+    def checkpoint(self, step: Step) -> Checkpoint:
+        return Checkpoint(lambda folder: self.model.save_pretrained(folder, self.sensors, self.provenance))
+
+
+def _policy_stage_model(cfg: TrainConfig, dataset):
+    """The model of ``cfg.init``, checked against the run's mode, overrides and data."""
+    from wmgen.model.presets import apply_overrides
+    from wmgen.model.pretrained import load_world_model
+    from wmgen.model.world_model import check_override_types
+
+    model, meta = load_world_model(cfg.init)
+    if model.cfg.mode != cfg.mode:
+        raise WmgenError(f"{meta['path']}: a {model.cfg.mode} model; train its policy with --mode {model.cfg.mode}")
+    foreign = [k for k in cfg.model_overrides if not k.startswith("loss.")]
+    if foreign:
+        raise WmgenError(f"--set {', '.join(foreign)}: the policy stage keeps {cfg.init}'s architecture; "
+                         "only loss.* fields may be set")
+    if cfg.model_overrides:
+        try:
+            model.cfg = apply_overrides(model.cfg, check_override_types(model.cfg, cfg.model_overrides))
+        except (TypeError, ValueError) as e:
+            raise WmgenError(f"--set {cfg.model_overrides}: {e}") from None
+    if model.cfg.loss.recover_weight > 0:
+        raise WmgenError("the policy stage has no imagined-push term: give --set loss.recover_weight=0")
+    sensors = dict(dataset.sensor_config)
+    plain = json.loads(json.dumps(sensors))  # tuples as lists, as the checkpoint's config.json holds them
+    if meta["sensors"] is not None and json.loads(json.dumps(meta["sensors"])) != plain:
+        changed = sorted(k for k in set(plain) | set(meta["sensors"]) if plain.get(k) != meta["sensors"].get(k))
+        raise WmgenError(f"{cfg.data}: its sensors differ from those {meta['path']} was trained on "
+                         f"({', '.join(changed)}); train the policy on data collected with the same sensors")
+    return model, sensors
+
+
 def train(cfg: TrainConfig) -> dict:
     """Train (or resume) a run; returns a summary with the final losses and timings."""
     cfg = cfg.resolved()
     dist = DistributedContext.from_env()
     device = dist.device if dist.enabled else _device(cfg.device)
+    policy = cfg.stage == "policy"
     run = TrainingRun(  # checks the run folder before anything is read: a refusal leaves no trace
-        cfg, desc=f"train {cfg.mode}", required=MODEL_FILES, resume_free=TrainConfig.RESUME_FREE,
-        postfix=("total", "rgb", "bev", "action", "kl_raw"), batch_unit="episodes", device=device,
-        loader_workers=cfg.loader_workers, dist=dist,
+        cfg, desc=f"train {cfg.mode}" + (" policy" if policy else ""), required=MODEL_FILES,
+        resume_free=TrainConfig.RESUME_FREE,
+        postfix=("total", "action", "kl_raw") if policy else ("total", "rgb", "bev", "action", "kl_raw"),
+        batch_unit="episodes", device=device, loader_workers=cfg.loader_workers, dist=dist,
     )
     dataset = open_training_data(cfg.data, cfg.window, cfg.stride, verify=dist.is_main)
+    if policy:
+        if dist.enabled:
+            raise WmgenError("the policy stage runs in one process: start it without torchrun")
+        init, sensors = _policy_stage_model(cfg, dataset)
+        return run.train(dataset, lambda resume_from: PolicyStep(cfg, init, sensors, device, dist, resume_from))
     sensors = dict(dataset.sensor_config)
     model_cfg = build_model_config(cfg, sensors)
     return run.train(dataset, lambda resume_from: WorldModelStep(

@@ -23,7 +23,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -182,7 +182,9 @@ class TrainingRun:
             raise TrainingError(f"{self.folder}: --resume, but the run has no train_config.json to check the "
                                 "arguments against; train into a new --out")
         saved = json.loads(saved_path.read_text())
-        diff = [k for k in self.config if k not in resume_free and saved.get(k) != self.config[k]]
+        # a field added since the run was written reads as its default
+        defaults = {f.name: f.default for f in fields(self.cfg) if f.default is not MISSING}
+        diff = [k for k in self.config if k not in resume_free and saved.get(k, defaults.get(k)) != self.config[k]]
         if diff:
             raise TrainingError(
                 f"{self.folder}: --resume with different settings "

@@ -385,6 +385,8 @@ def _add_collect(sub) -> None:
                    help="DART-style noise: σ of Gaussian noise added to the applied steering and acceleration "
                         "(action units, [-1, 1] range) on every undisturbed frame; labels stay the expert's "
                         f"(default {_show(d['action_noise'])})")
+    p.add_argument("--range-m", type=float, default=d["range_m"], metavar="M",
+                   help="the range scan's reach in metres (default: the preset's; recorded in the manifest)")
     p.add_argument("--shard-range", type=_shard_range, default=d["shard_range"], metavar="START:END",
                    help="collect only these shards of the plan (cluster fan-out); finish with --resume")
     p.add_argument("--resume", action="store_true", help="finish an interrupted collection in --out")
@@ -406,7 +408,7 @@ def _add_info(sub) -> None:
 
 
 def _add_train(sub) -> None:
-    from wmgen.training.config import TrainConfig
+    from wmgen.training.config import POLICY_STAGE, TrainConfig
 
     d = _defaults(TrainConfig)
     p = _command(sub, "train", cmd_train, "Train the world model (--mode wm) or the behaviour-cloning ablation (--mode bc).")
@@ -421,10 +423,19 @@ def _add_train(sub) -> None:
     p.add_argument("--batch-size", type=int, default=d["batch_size"],
                    help="episodes per step per process (default: the preset's)")
     p.add_argument("--lr", type=float, default=d["lr"], help="peak 1cycle learning rate (default: the preset's)")
-    p.add_argument("--window", type=int, default=d["window"], help=f"frames per episode (default {d['window']})")
+    p.add_argument("--window", type=int, default=d["window"],
+                   help="frames per episode (default 12; the policy stage: 24)")
     p.add_argument("--seed", type=int, default=d["seed"], help=f"random seed (default {d['seed']})")
     p.add_argument("--checkpoint-every", type=int, default=d["checkpoint_every"],
                    help="steps between checkpoints (default: the preset's)")
+    p.add_argument("--stage", default=d["stage"], choices=["joint", "policy"],
+                   help="joint: the whole model; policy: only the policy, on the frozen model of --init "
+                        f"(its own defaults: {POLICY_STAGE['steps']} steps of {POLICY_STAGE['batch_size']} "
+                        f"episodes of {POLICY_STAGE['window']} frames at lr {POLICY_STAGE['lr']}) (default {d['stage']})")
+    p.add_argument("--init", default=d["init"], metavar="RUN",
+                   help="the policy stage's trained model: a run, step or save_pretrained folder")
+    p.add_argument("--keep-policy", dest="fresh_policy", action="store_false",
+                   help="the policy stage continues the policy of --init instead of a new one")
     p.add_argument("--loader-workers", type=int, default=d["loader_workers"],
                    help=f"DataLoader worker processes (default {d['loader_workers']})")
     p.add_argument("--device", default=d["device"], help=f"auto, cpu, cuda, cuda:1 ... (default {d['device']})")

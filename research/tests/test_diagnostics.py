@@ -237,3 +237,39 @@ def test_policy_head_writes_a_checkpoint_that_drives_with_the_fresh_policy(tiny_
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("policy."))
     with pytest.raises(SystemExit):  # an existing folder is refused
         mod.main([str(tiny_checkpoint), "--train", str(tiny_dataset), "--test", str(tiny_dataset), "--out", str(out)])
+
+
+def test_far_cue_reads_the_forward_return_and_probes_each_feature_set(tiny_dataset, tmp_path):
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    mod = _load("far_cue")
+    scan = np.full((2, 360), 100.0)
+    rate = np.zeros((2, 360))
+    scan[0, 359], rate[0, 359] = 40.0, -3.0  # 1° right of the heading: the leader
+    scan[0, 90] = 5.0  # a car to the left is not ahead
+    scan[1, 10] = 20.0  # 10° off the heading: outside the ±3° cone
+    dist, closing = mod.forward_return(scan, rate, 100.0)
+    assert dist.tolist() == [40.0, 100.0] and closing.tolist() == [-3.0, 0.0]
+
+    run = tmp_path / "grid"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny-bev", steps=2, batch_size=1, window=4,
+                      progress=False))
+    with pytest.raises(SystemExit, match="1 training and 1 held-out frames"):  # the tiny drives: one leader
+        mod.main([str(run), "--train", str(tiny_dataset), "--test", str(tiny_dataset), "--windows", "4",
+                  "--window", "10", "--test-window", "10", "--out", str(tmp_path / "far.json")])
+
+    # the probe itself, on made-up features: the first set encodes the distance, the second is noise
+    rng = np.random.default_rng(0)
+
+    def frames(n: int) -> dict:
+        y = rng.uniform(5.0, 120.0, n)
+        cue = np.stack([y, y**2 / 100.0], 1) + rng.normal(0, 0.5, (n, 2))
+        return {"y": y, "rate": rng.normal(0, 1, n), "lifted scan": cue, "s": rng.normal(0, 1, (n, 4)),
+                "s+H": np.concatenate([cue, rng.normal(0, 1, (n, 4))], 1)}
+
+    rows, base, counts = mod.probe(frames(400), frames(200), 32.0, 80.0)
+    assert rows["lifted scan"]["distance_r2"] > 0.95 and rows["s+H"]["distance_r2"] > 0.95
+    assert rows["s"]["distance_r2"] < 0.1 and rows["s"]["far_distance_mae_m"] > 5 * rows["lifted scan"]["far_distance_mae_m"]
+    assert 0 < counts["test_frames_leader_beyond_bev"] < counts["test_frames_leader_in_grid"] < 200
+    assert base > rows["lifted scan"]["far_distance_mae_m"]

@@ -29,7 +29,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -80,6 +80,7 @@ class CollectConfig:
     appearances: tuple[str, ...] | None = None  # None = wmgen.sim.appearance.TRAIN_APPEARANCES
     disturbances: str = ""  # wmgen.sim.disturbance spec applied to every drive; "" = none
     action_noise: tuple[float, float] = (0.0, 0.0)  # DriveSpec.action_noise of every drive
+    range_m: float | None = None  # the range scan's reach [m]; None = the preset's
     resume: bool = False
     shard_range: tuple[int, int] | str | None = None  # collect only shards [start, end)
 
@@ -113,6 +114,12 @@ class CollectConfig:
                     raise ValueError(f"{name} must be a non-empty list of names, got {value!r}")
                 setattr(self, name, tuple(value))
         self.action_noise = check_action_noise(self.action_noise)
+        if self.range_m is not None:
+            if SENSOR_PRESETS[self.preset].range is None:
+                raise ValueError(f"range_m: the {self.preset!r} preset has no range scan; drop --range-m")
+            self.range_m = float(self.range_m)
+            if not 0.0 < self.range_m <= 1000.0:
+                raise ValueError(f"range_m must be in (0, 1000] m, got {self.range_m}")
         if isinstance(self.shard_range, str):
             self.shard_range = parse_shard_range(self.shard_range)
         if self.shard_range is not None:
@@ -138,7 +145,15 @@ class CollectConfig:
             "disturbances": self.disturbances,
             # only when used, so that manifests written before the option still resume
             **({"action_noise": list(self.action_noise)} if any(self.action_noise) else {}),
+            **({"range_m": self.range_m} if self.range_m is not None else {}),
         }
+
+    def sensors(self) -> SensorConfig:
+        """The preset's sensors, the range scan's reach replaced by ``range_m`` when given."""
+        sensors = SENSOR_PRESETS[self.preset]
+        if self.range_m is None:
+            return sensors
+        return replace(sensors, range=replace(sensors.range, max_range_m=self.range_m))
 
 
 def parse_shard_range(text: str) -> tuple[int, int]:
@@ -402,7 +417,7 @@ def collect(
 ) -> Manifest:
     """Run (or resume) the collection described by ``cfg``; returns the final manifest."""
     out = Path(cfg.out)
-    sensors = json.loads(json.dumps(SENSOR_PRESETS[cfg.preset].to_dict()))
+    sensors = json.loads(json.dumps(cfg.sensors().to_dict()))
     args = cfg.dataset_args()
     if drive_fn is record_drive:
         _check_names(args)

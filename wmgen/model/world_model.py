@@ -49,6 +49,9 @@ class LossConfig:
     """
 
     action_weight: float = 1.0  # L1 action (a Laplace likelihood)
+    # relative weight of the L1 on frames where the expert brakes (acceleration < -0.1): the
+    # expert brakes on about one frame in eight, and an L1 fit tends to the median there; 1 = the paper
+    brake_weight: float = 1.0
     kl_weight: float = 1.0
     kl_dyn: float = 0.5  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
     kl_rep: float = 0.01  # weight of KL(q ‖ sg(p)): regularises the posterior
@@ -82,6 +85,8 @@ class LossConfig:
             raise ValueError(f"loss.free_nats/free_nats_dyn must be >= 0, got {self.free_nats}/{self.free_nats_dyn}")
         if self.kl_applied < 0:
             raise ValueError(f"loss.kl_applied must be >= 0, got {self.kl_applied}")
+        if not self.brake_weight > 0:
+            raise ValueError(f"loss.brake_weight must be > 0, got {self.brake_weight}")
         for name in ("policy_kl_grad", "history_kl_grad"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"loss.{name} must be in [0, 1], got {getattr(self, name)}")
@@ -166,7 +171,7 @@ OPTIONAL_FIELDS = frozenset({
     "encoder.scene_queries", "rssm.init_std", "loss.policy_kl_grad", "loss.history_kl_grad",
     "loss.kl_applied", "loss.recover_weight", "loss.recover_horizon", "loss.recover_push",
     "loss.recover_push_frames", "latent", "grid", "bev_resolution", "bev_ego_row", "cameras",
-    "range_beams", "range_max_m", "grid.policy_route", "grid.posterior_ego",
+    "range_beams", "range_max_m", "grid.policy_route", "grid.posterior_ego", "loss.brake_weight",
 })
 """Fields added after the first checkpoints were written: when a config.json lacks one, its
 default reproduces what that older wmgen did. Any other missing field is an error."""
@@ -333,6 +338,10 @@ class Rollout:
     def latents(self) -> torch.Tensor:
         """z_t = [s_t, H_{t-1}] (B, T, S + Hd): the decoders' input."""
         return torch.cat([self.states, self.histories], dim=-1)
+
+
+BRAKING = -0.1
+"""An expert acceleration below this is a braking frame (``loss.brake_weight``)."""
 
 
 def _scale_grad(x: torch.Tensor, k: float) -> torch.Tensor:
@@ -592,7 +601,7 @@ class WorldModel(nn.Module):
             kw["generator"] = generator
         total, terms = self.decoder.loss(z, rgb, bev, **kw)
         terms = dict(terms)
-        terms["action"] = lc.action_weight * F.l1_loss(rollout.actions, batch["action"])
+        terms["action"] = lc.action_weight * self.action_l1(rollout.actions, batch["action"])
         total = total + terms["action"]
         if rollout.prior is not None:
             q, p = rollout.posterior, rollout.prior
@@ -611,6 +620,59 @@ class WorldModel(nn.Module):
                 terms["recover"] = lc.recover_weight * self.imagine_push(rollout, generator)[0].mean()
                 total = total + terms["recover"]
         return total, terms
+
+    def action_l1(self, actions: torch.Tensor, expert: torch.Tensor) -> torch.Tensor:
+        """The mean L1 between the policy's and the expert's actions (B, T, 2), each frame where the
+        expert brakes weighted ``loss.brake_weight`` against 1 (the weights normalised to mean 1)."""
+        err = (actions - expert).abs()
+        if self.cfg.loss.brake_weight == 1.0:
+            return err.mean()
+        w = torch.where(expert[..., 1:] < BRAKING, self.cfg.loss.brake_weight, 1.0)
+        return (w * err).mean() / w.mean()
+
+    def policy_loss(
+        self, batch: dict, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The terms of the ELBO that reach the policy, with every other part of the model held
+        fixed (``wmgen train --stage policy``): L1 to the expert's actions on the posterior means,
+        and (mode wm) the dynamics KL, whose only path to a trainable weight is then the policy's
+        action a_{t-1} into the prior (for the grid, through the bicycle warp as well).
+
+        The posterior does not read the policy's actions, so the states are computed once without
+        a graph; only the vector layout's GRU reads a_t, and there the histories are those of the
+        policy being trained, without a gradient through them."""
+        lc = self.cfg.loss
+        if lc.recover_weight > 0:
+            raise ValueError("loss.recover_weight > 0 is not part of the policy stage; set it to 0")
+        with torch.no_grad():
+            r = self.observe(self.encode(batch), batch.get("applied_action", batch["action"]), sample=False)
+        b, t_len = r.states.shape[:2]
+        s, h = r.states.flatten(0, 1), r.histories.flatten(0, 1)
+        if self.grid:
+            route = None if r.routes is None else r.routes.flatten(0, 1)
+            a = self.policy(s, h, r.speeds.flatten(0, 1), route)
+        else:
+            a = self.policy(s, h)
+        a = a.unflatten(0, (b, t_len))
+        terms = {"action": lc.action_weight * self.action_l1(a, batch["action"])}
+        weight = lc.kl_weight * lc.kl_dyn * lc.policy_kl_grad
+        if self.cfg.mode == "bc" or weight == 0 or t_len < 2:
+            return terms["action"], terms
+        a_prev = a[:, :-1].flatten(0, 1)
+        q = Gaussian(r.posterior.mean[:, 1:].flatten(0, 1), r.posterior.std[:, 1:].flatten(0, 1))
+        if self.grid:
+            with torch.no_grad():  # H_{t-1}, before any warp: what observe's prior moved
+                h_prev = self.rssm.history(r.histories[:, :-1].flatten(0, 1), r.states[:, :-1].flatten(0, 1))
+            motion, v_hat = bicycle(a_prev, r.speeds[:, :-1].flatten(0, 1))
+            prior = self.rssm.prior(self.rssm.warp(h_prev, motion), a_prev, v_hat)
+            per = 1.0 / self.cfg.grid.cells
+        else:
+            prior = self.rssm.prior(r.histories[:, 1:].flatten(0, 1), a_prev)
+            per = 1.0
+        kl = per * gaussian_kl(q, prior)
+        terms["kl"] = weight * kl.clamp(min=lc.free_nats_dyn).mean()
+        terms["kl_raw"] = kl.mean().detach()
+        return terms["action"] + terms["kl"], terms
 
     def imagine_push(
         self, rollout: Rollout, generator: torch.Generator | None = None, push: float | None = None
