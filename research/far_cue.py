@@ -31,7 +31,7 @@ from wmgen.fileio import atomic_write_json
 from wmgen.model.pretrained import load_world_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling probe's ridge fit
-from probe_latent import _fit, _predict, r2  # noqa: E402
+from probe_latent import _fit, _predict, r2
 
 FORWARD_DEG = 3.0
 
@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['dims']} features")
     print(f"{'constant':12s} R² 0, MAE beyond {args.near_m:.0f} m {base:.1f} m")
     result = {"checkpoint": str(meta["path"]), "args": vars(args), "probes": rows, "constant_far_mae_m": base,
-              **counts, "test_frames": int(len(test["y"]))}
+              **counts, "test_frames": len(test["y"])}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result)

@@ -25,7 +25,6 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Callable
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from wmgen.decoders.base import DecodedFrames, DecoderSpec, accepts
