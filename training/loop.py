@@ -132,7 +132,7 @@ class PolicyStep(TrainingStep):
     frozen parts copied), so ``wmgen eval`` and the studio read it as any other."""
 
     def __init__(self, cfg: TrainConfig, init, sensors: dict, device: torch.device,
-                 dist: DistributedContext, resume_from: Path | None) -> None:
+                 resume_from: Path | None) -> None:
         from safetensors.torch import load_file
 
         model = init.to(device)
@@ -181,9 +181,10 @@ def _policy_stage_model(cfg: TrainConfig, dataset):
     if model.cfg.loss.recover_weight > 0:
         raise WmgenError("the policy stage has no imagined-push term: give --set loss.recover_weight=0")
     sensors = dict(dataset.sensor_config)
-    plain = json.loads(json.dumps(sensors))  # tuples as lists, as the checkpoint's config.json holds them
-    if meta["sensors"] is not None and json.loads(json.dumps(meta["sensors"])) != plain:
-        changed = sorted(k for k in set(plain) | set(meta["sensors"]) if plain.get(k) != meta["sensors"].get(k))
+    # both as JSON holds them (tuples as lists), so that only real differences are named
+    plain, saved = json.loads(json.dumps(sensors)), json.loads(json.dumps(meta["sensors"]))
+    if saved is not None and saved != plain:
+        changed = sorted(k for k in set(plain) | set(saved) if plain.get(k) != saved.get(k))
         raise WmgenError(f"{cfg.data}: its sensors differ from those {meta['path']} was trained on "
                          f"({', '.join(changed)}); train the policy on data collected with the same sensors")
     return model, sensors
@@ -195,6 +196,8 @@ def train(cfg: TrainConfig) -> dict:
     dist = DistributedContext.from_env()
     device = dist.device if dist.enabled else _device(cfg.device)
     policy = cfg.stage == "policy"
+    if policy and dist.enabled:
+        raise WmgenError("the policy stage runs in one process: start it without torchrun")
     run = TrainingRun(  # checks the run folder before anything is read: a refusal leaves no trace
         cfg, desc=f"train {cfg.mode}" + (" policy" if policy else ""), required=MODEL_FILES,
         resume_free=TrainConfig.RESUME_FREE,
@@ -203,10 +206,8 @@ def train(cfg: TrainConfig) -> dict:
     )
     dataset = open_training_data(cfg.data, cfg.window, cfg.stride, verify=dist.is_main)
     if policy:
-        if dist.enabled:
-            raise WmgenError("the policy stage runs in one process: start it without torchrun")
         init, sensors = _policy_stage_model(cfg, dataset)
-        return run.train(dataset, lambda resume_from: PolicyStep(cfg, init, sensors, device, dist, resume_from))
+        return run.train(dataset, lambda resume_from: PolicyStep(cfg, init, sensors, device, resume_from))
     sensors = dict(dataset.sensor_config)
     model_cfg = build_model_config(cfg, sensors)
     return run.train(dataset, lambda resume_from: WorldModelStep(
