@@ -235,3 +235,18 @@ def test_the_near_start_rule_forks_where_a_vehicle_is_close():
     assert starts == sorted(seen) and 1 <= len(starts) <= 2
     assert all(d <= 22.0 for d in seen.values()) and starts[0] >= 3
     assert all(b - a >= 5 for a, b in itertools.pairwise(starts))
+
+
+def test_scan_scores_count_return_cells_far_cells_and_the_rate_error():
+    from wmgen.fidelity.fork import scan_scores
+
+    true = np.zeros((3, 6, 4), np.float32)
+    true[0, 1, 1], true[2, 1, 1] = 1.0, -5.0  # a far car closing at 5 m/s
+    true[0, 4, 2], true[2, 4, 2] = 1.0, 0.0  # a near one keeping its distance
+    pred = np.zeros_like(true)
+    pred[0, 1, 1], pred[2, 1, 1] = 0.9, -3.0  # the far car found, its rate 2 m/s off
+    pred[0, 5, 0] = 0.7  # a phantom near
+    pred[0, 4, 2] = 0.4  # the near car below ½: missed
+    s = scan_scores(pred, true, far_rows=3)
+    assert (s["inter"], s["union"]) == (1, 3) and (s["far_inter"], s["far_union"]) == (1, 1)
+    assert s["rate_n"] == 2 and s["rate_abs_sum"] == pytest.approx(2.0)

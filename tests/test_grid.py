@@ -239,13 +239,14 @@ def test_a_decoder_that_does_not_take_grids_says_so():
 
 @pytest.fixture(scope="module")
 def grid_checkpoint(tiny_dataset, tmp_path_factory):
-    """A tiny-bev world model trained 2 steps on the tiny dataset (which records the range scan)."""
+    """A tiny-bev world model with the range-scan head, trained 2 steps on the tiny dataset (which
+    records the range scan)."""
     from wmgen.training.config import TrainConfig
     from wmgen.training.loop import train
 
     run = tmp_path_factory.mktemp("grid_ckpt") / "run"
     train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny-bev", steps=2, batch_size=1, window=4,
-                      progress=False))
+                      progress=False, model_overrides={"grid.scan_head": True}))
     return run
 
 
@@ -267,6 +268,12 @@ def test_grid_checkpoint_drives_decodes_and_is_checked_by_fidelity(grid_checkpoi
                  "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["forks"] == 2 and len(result["fork_records"]) == 2
+    # the scan head's imagination is scored against the simulator's scan; the baselines are exact at 0 s
+    now, later = (result["summary"]["all"]["horizons"][h] for h in ("0", "0.5"))
+    assert now["frozen"]["scan"]["iou"] == 1.0 and now["ego_warp"]["scan"]["iou"] == 1.0
+    assert now["frozen"]["scan"]["rate_mae_ms"] == 0.0 and now["model"]["scan"]["return_cells"] > 0
+    assert later["model"]["scan"]["n"] == 2 and later["model"]["scan"]["iou"] is not None
+    assert "## Range scan in the grid" in out.with_suffix(".md").read_text()
 
 
 def test_deployment_reuses_the_last_frames_tokens_without_changing_the_action():
@@ -306,6 +313,29 @@ def test_viewer_steers_a_grid_model_and_a_push_turns_the_imagined_world(grid_che
     # the history the next step is conditioned on moved with the ego: the two pushes differ in it
     assert not torch.allclose(left.history, right.history)
     assert left_bev.shape == s.decoded()[1].shape
+    # the range scan the state holds beside the recorded one, in the grid's cells
+    assert s.has_scan
+    g = model.cfg.grid
+    sc = s.scan()
+    assert sc["decoded_scan"].shape == sc["real_scan"].shape == (g.rows, g.cols, 3)
+    assert sc["decoded_scan"].dtype == np.uint8
+    s.reset()
+    assert s.scan(0)["real_scan"].max() == 255  # the recorded drive's first frame has a return: white
+
+
+def test_colour_scan_draws_returns_by_their_range_rate():
+    from wmgen.viewer.frames import colour_scan
+
+    planes = np.zeros((3, 4, 2), np.float32)
+    planes[1] = 1.0  # all free ...
+    planes[1, 0] = 0.0  # ... but the far row: unknown
+    planes[0, 1, 0], planes[2, 1, 0] = 1.0, -10.0  # a return closing fast
+    planes[0, 1, 1], planes[2, 1, 1] = 1.0, 10.0  # one drawing away
+    planes[0, 2, 0] = 1.0  # one keeping its distance
+    img = colour_scan(planes, ego_cell=(3, 1))
+    assert img[0, 0].tolist() == [0, 0, 0] and img[3, 0].tolist() == [70, 70, 70]
+    assert img[1, 0].tolist() == [255, 55, 55] and img[1, 1].tolist() == [55, 55, 255]
+    assert img[2, 0].tolist() == [255, 255, 255] and img[3, 1].tolist() == [60, 200, 90]
 
 
 def test_the_small_bev_preset_is_the_shipped_grid_models_config():
@@ -396,3 +426,57 @@ def test_an_ego_free_posterior_keeps_the_previous_action_out_of_the_policys_inpu
     with torch.no_grad():
         left, right = (model.prior_step(h, torch.tensor([[k, 0.0]]).expand(2, 2), speed)[0] for k in (0.5, -0.5))
     assert not torch.allclose(left.mean, right.mean)
+
+
+def test_the_scan_head_decodes_the_range_planes_and_its_term_reaches_the_state(tmp_path):
+    """``grid.scan_head``: a likelihood term for the range scan's planes from s_t. It adds a
+    ``scan`` term, its gradient reaches the posterior, it decodes probabilities and m/s from any
+    state (imagined too), it falls as the head fits, and it survives save → load."""
+    from wmgen.model.grid_rssm import RATE_UNIT
+    from wmgen.training.checkpoint import load_model, save_checkpoint
+
+    model = _model(**{"grid.scan_head": True})
+    assert _model().scan_head is None
+    batch = _batch(model)
+    batch["range_rate"][:, :, 0] = -6.0  # the car 12 m ahead closes at 6 m/s
+    total, terms = model.loss(batch)
+    assert "scan" in terms and torch.isfinite(terms["scan"])
+    terms["scan"].backward()
+    assert model.rssm.posterior_head.out.weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        r = model.observe(model.encode(batch), batch["applied_action"], sample=False)
+        planes = model.decode_scan(r.states)
+        g = model.cfg.grid
+        assert planes.shape == (2, 4, 3, g.rows, g.cols)
+        assert 0 <= planes[:, :, :2].min() and planes[:, :, :2].max() <= 1
+        im = model.imagine(r.final, 2)
+        assert model.decode_scan(im.states).shape == (2, 2, 3, g.rows, g.cols)
+    # the head alone fits the rate of the return: the term falls, the decoded rate nears -6 m/s
+    opt = torch.optim.Adam(model.scan_head.parameters(), lr=1e-2)
+    with torch.no_grad():
+        obs = model.encode(batch)
+        s = model.observe(obs, batch["applied_action"], sample=False).states.flatten(0, 1)
+        target = obs.lifted[:, :, model.grid_encoder.scan_channels].flatten(0, 1)
+    first = model.scan_head.loss(s, target).item()
+    for _ in range(150):
+        opt.zero_grad()
+        loss = model.scan_head.loss(s, target)
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.5 * first
+    hit = target[:, 0] > 0
+    with torch.no_grad():
+        rate = model.scan_head.decode(s)[:, 2][hit]
+    assert rate.mean().item() == pytest.approx(-6.0, abs=0.3 * RATE_UNIT)
+    opt = torch.optim.Adam(model.parameters())
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    save_checkpoint(tmp_path / "run", model, opt, sched, 1, {}, {}, sensors=SENSOR_PRESETS["tiny"].to_dict())
+    loaded, _ = load_model(tmp_path / "run")
+    assert loaded.cfg.grid.scan_head and torch.equal(loaded.scan_head.net[0].weight, model.scan_head.net[0].weight)
+
+
+def test_a_scan_head_without_a_range_scan_is_refused_by_name():
+    with pytest.raises(ValueError, match="grid.scan_head.*range_beams = 0"):
+        _model(**{"grid.scan_head": True, "range_beams": 0})
+    with pytest.raises(ValueError, match="loss.scan_weight"):
+        _model(**{"loss.scan_weight": -1.0})

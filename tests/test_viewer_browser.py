@@ -412,3 +412,30 @@ def test_decoders_ab_and_dream_meter_in_chromium(tiny_checkpoint, tiny_dataset, 
         assert len(client.session.state.steps) == 11
         assert client.frames_sent - sent < 5
         page.screenshot(path=str(tmp_path / "ab.png"))
+
+
+def test_a_scan_head_models_range_scan_streams_in_chromium(tiny_dataset, tmp_path):
+    """A grid model with the range-scan head: the page shows a third picture, the recorded scan
+    beside the one the state holds, and it follows a step into imagination."""
+    sync_playwright = _playwright()
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+    from wmgen.viewer.server import ViewConfig, ViewerServer
+
+    run = tmp_path / "grid"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny-bev", steps=1, batch_size=1, window=4,
+                      progress=False, model_overrides={"grid.scan_head": True}))
+    app = ViewerServer(ViewConfig(checkpoint=str(run), data=str(tiny_dataset), port=0,
+                                  export_dir=str(tmp_path / "exports")))
+    with _in_chromium(sync_playwright, app) as (url, browser):
+        page = browser.new_page(viewport={"width": 900, "height": 900})
+        page.set_default_timeout(TIMEOUT_MS)
+        page.goto(url + PAGE_QUERY)
+        _wait_step(page, 3)
+        page.wait_for_function("() => [...document.images].filter(i => i.src.startsWith('blob:')).length >= 3")
+        assert "range scan" in page.inner_text("body")
+        scan_before = _frames(page)[2]
+        assert _tile_spread(page, scan_before, 0, 2) > 1.0  # the recorded scan: not a flat tile
+        _press(page, "step")
+        _wait_step(page, 4)
+        page.wait_for_function("old => ![...document.images].some(i => i.src === old)", arg=scan_before)

@@ -201,7 +201,7 @@ def train(cfg: TrainConfig) -> dict:
     run = TrainingRun(  # checks the run folder before anything is read: a refusal leaves no trace
         cfg, desc=f"train {cfg.mode}" + (" policy" if policy else ""), required=MODEL_FILES,
         resume_free=TrainConfig.RESUME_FREE,
-        postfix=("total", "action", "kl_raw") if policy else ("total", "rgb", "bev", "action", "kl_raw"),
+        postfix=("total", "action", "kl_raw") if policy else ("total", "rgb", "bev", "scan", "action", "kl_raw"),
         batch_unit="episodes", device=device, loader_workers=cfg.loader_workers, dist=dist,
     )
     dataset = open_training_data(cfg.data, cfg.window, cfg.stride, verify=dist.is_main)

@@ -508,6 +508,33 @@ class ViewerSession:
             out["truth_bev"] = None if sim is None else fr.colour_bev(sim.bev, sim.route)
         return out
 
+    @property
+    def has_scan(self) -> bool:
+        """Whether the model reads a range scan back from its states (``grid.scan_head``)."""
+        return getattr(self.model, "scan_head", None) is not None
+
+    @torch.no_grad()
+    def scan(self, i: int | None = None) -> dict:
+        """The range scan in the grid at step ``i`` (default the cursor), coloured by
+        ``frames.colour_scan``: decoded (what the state holds, imagined or observed) and real (the
+        recorded scan rasterised, None past the recording or without a scan)."""
+        if not self.has_scan:
+            raise WmgenError("this model has no range-scan head (grid.scan_head): there is no scan to show")
+        st = self._need_episode()
+        rec = st.steps[st.cursor if i is None else i]
+        model, g = self.model, self.model.cfg.grid
+        ego = (min(g.rows - 1, int(g.ahead_m / g.cell_m)), g.cols // 2)
+        decoded = model.decode_scan(rec.state)[0].numpy()
+        real = None
+        ep = st.episode
+        if ep.range_scan is not None and rec.t < ep.frames:
+            planes = model.rssm.geometry.range_raster(torch.from_numpy(ep.range_scan[rec.t][None]),
+                                                      torch.from_numpy(ep.range_rate[rec.t][None]),
+                                                      model.cfg.range_max_m)[0].numpy()
+            planes[2] *= 10.0  # the raster keeps the rate in 10 m/s units
+            real = fr.colour_scan(planes, ego)
+        return {"decoded_scan": fr.colour_scan(decoded, ego), "real_scan": real}
+
     def panel(self, i: int | None = None, size: int = 160) -> np.ndarray:
         """Step ``i`` as one studio ``frame_panel``: real camera | decoded RGB | real BEV | decoded
         BEV, the policy's and the applied action as bars, a caption (uncertainty, KL)."""

@@ -60,6 +60,26 @@ def colour_bev(labels: np.ndarray, route: np.ndarray | None = None) -> np.ndarra
     return colorize_bev(np.clip(np.asarray(labels), 0, len(BEV_CLASSES) - 1), route)
 
 
+SCAN_RATE_FULL = 10.0  # m/s of range rate drawn at full colour
+SCAN_FREE, SCAN_EGO = 70, (60, 200, 90)
+
+
+def colour_scan(planes: np.ndarray, ego_cell: tuple[int, int] | None = None) -> np.ndarray:
+    """A range scan in the grid (3, Gh, Gw): return (probability), free space, range rate [m/s]
+    → (Gh, Gw, 3) uint8, farthest row on top as in the BEV. Unknown cells are black, free space
+    grey, a return white, turning red as it closes and blue as it draws away; the ego's cell green."""
+    p = np.clip(planes[0], 0.0, 1.0)[..., None]
+    free = np.clip(planes[1], 0.0, 1.0)[..., None] * SCAN_FREE
+    closing = np.clip(-planes[2] / SCAN_RATE_FULL, 0.0, 1.0)[..., None]
+    away = np.clip(planes[2] / SCAN_RATE_FULL, 0.0, 1.0)[..., None]
+    hit = 255.0 - 200.0 * np.concatenate([away, closing + away, closing], -1)
+    img = free * (1.0 - p) + hit * p
+    img = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    if ego_cell is not None:
+        img[ego_cell] = SCAN_EGO
+    return img
+
+
 def upscale_nearest(img: np.ndarray, factor: int) -> np.ndarray:
     """Each pixel as a factor × factor block (crisp class rasters in the 3D scene)."""
     return np.ascontiguousarray(np.repeat(np.repeat(img, factor, axis=0), factor, axis=1))

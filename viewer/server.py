@@ -359,6 +359,9 @@ class ClientApp:
         q = self.cfg.jpeg_quality
         self.gui_camera = gui.add_image(blank, label="camera", format="jpeg", jpeg_quality=q)
         self.gui_bev = gui.add_image(blank, label="BEV", format="jpeg", jpeg_quality=q)
+        # the range scan the state holds, out to the grid's reach (models with a scan head)
+        self.gui_scan = gui.add_image(blank, label="range scan", format="jpeg", jpeg_quality=q)
+        self.gui_scan.visible = self.session.has_scan
         self.gui_truth = gui.add_checkbox(
             "truth (simulator)",
             False,
@@ -711,6 +714,12 @@ class ClientApp:
             truth_line = f"\n\n{UNAVAILABLE}"
         cam = fr.tile_row(f["real_rgb"], cams, h, "camera", truth_cam)
         bev = fr.tile_row(f["real_bev"], bevs, h, "BEV", truth_bev)
+        scan = None
+        if s.has_scan:
+            sc = s.scan()
+            scan = fr.tile_row(sc["real_scan"], [(sc["decoded_scan"], ["decoded range scan", "from the state",
+                                                                       "red closing, blue opening"])],
+                               2 * h, "range scan")
         meter, value, colour = dream_meter(rec, self.dream, st.episode.frames)
         note, self.note = self.note, ""
         status = status_text(s, self.playing) + truth_line
@@ -720,6 +729,8 @@ class ClientApp:
         with self.client.atomic():  # GUI messages only: the page shows them without a 3D frame
             self.gui_camera.image = cam
             self.gui_bev.image = bev
+            if scan is not None:
+                self.gui_scan.image = scan
             self.gui_status.content = status
             self.gui_meter_md.content = meter
             self.gui_meter.value = value

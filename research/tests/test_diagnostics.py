@@ -264,8 +264,9 @@ def test_far_cue_reads_the_forward_return_and_probes_each_feature_set(tiny_datas
 
     def frames(n: int) -> dict:
         y = rng.uniform(5.0, 120.0, n)
-        cue = np.stack([y, y**2 / 100.0], 1) + rng.normal(0, 0.5, (n, 2))
-        return {"y": y, "rate": rng.normal(0, 1, n), "lifted scan": cue, "s": rng.normal(0, 1, (n, 4)),
+        rate = rng.normal(0, 1, n)
+        cue = np.stack([y, y**2 / 100.0, rate], 1) + rng.normal(0, [0.5, 0.5, 0.1], (n, 3))
+        return {"y": y, "rate": rate, "lifted scan": cue, "s": rng.normal(0, 1, (n, 4)),
                 "s+H": np.concatenate([cue, rng.normal(0, 1, (n, 4))], 1)}
 
     rows, base, counts = mod.probe(frames(400), frames(200), 32.0, 80.0)
@@ -273,3 +274,5 @@ def test_far_cue_reads_the_forward_return_and_probes_each_feature_set(tiny_datas
     assert rows["s"]["distance_r2"] < 0.1 and rows["s"]["far_distance_mae_m"] > 5 * rows["lifted scan"]["far_distance_mae_m"]
     assert 0 < counts["test_frames_leader_beyond_bev"] < counts["test_frames_leader_in_grid"] < 200
     assert base > rows["lifted scan"]["far_distance_mae_m"]
+    assert rows["lifted scan"]["closing_rate_r2"] > 0.9 and rows["lifted scan"]["closing_rate_r2_mlp"] > 0.5
+    assert rows["s"]["closing_rate_r2"] < 0.1 and rows["s"]["closing_rate_r2_mlp"] < 0.3

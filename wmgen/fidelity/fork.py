@@ -36,17 +36,22 @@ PREDICTORS = ("model", "frozen", "ego_warp")
 
 @dataclass
 class Future:
-    """Frames t0 .. t0 + K of one plan: camera (K+1, NCAM, H, W, 3) uint8, BEV (K+1, Hb, Wb)."""
+    """Frames t0 .. t0 + K of one plan: camera (K+1, NCAM, H, W, 3) uint8, BEV (K+1, Hb, Wb), and
+    where there is one the range scan in the model's grid (K+1, 3, Gh, Gw): return, free space,
+    range rate [m/s] (``GridGeometry.range_raster``'s planes; a model's decoded ones are
+    probabilities)."""
 
     rgb: np.ndarray
     bev: np.ndarray
+    scan: np.ndarray | None = None
 
 
 @dataclass
 class SimFuture(Future):
-    crashed: np.ndarray  # (K+1,) bool
-    on_road: np.ndarray  # (K+1,) bool
-    motion: np.ndarray  # (K+1, 3) pose of frame t0 + j in the ego frame of t0: dx, dy [m], dyaw [rad]
+    crashed: np.ndarray | None = None  # (K+1,) bool
+    on_road: np.ndarray | None = None  # (K+1,) bool
+    motion: np.ndarray | None = None  # (K+1, 3) pose of frame t0 + j in the ego frame of t0: dx, dy [m], dyaw [rad]
+    ranges: np.ndarray | None = None  # (K+1, 2, R) the simulator's range scan and range rate, where rendered
 
 
 def simulate(world, rng, suite, appearance: str, first: dict, steps: int, act) -> tuple[SimFuture, np.ndarray]:
@@ -55,6 +60,7 @@ def simulate(world, rng, suite, appearance: str, first: dict, steps: int, act) -
     ``first`` (the rendered fork frame: rgb, bev). Returns the future and the actions (K, 2)."""
     pose0 = np.asarray(world.ego_pose, np.float64)
     rgb, bev, crashed, on_road, motion = [first["rgb"]], [first["bev"]], [False], [True], [np.zeros(3)]
+    ranges = [np.stack([first["range"], first["range_rate"]])] if first.get("range") is not None else None
     actions = []
     for j in range(steps):
         a = np.asarray(act(j, world), np.float32)
@@ -63,13 +69,16 @@ def simulate(world, rng, suite, appearance: str, first: dict, steps: int, act) -
         obs = suite.render(world.scene_state(), appearance, rng)
         rgb.append(obs["rgb"])
         bev.append(obs["bev"])
+        if ranges is not None:
+            ranges.append(np.stack([obs["range"], obs["range_rate"]]))
         crashed.append(r.crashed)
         on_road.append(r.on_road)
         m = relative_motion(pose0, np.asarray(world.ego_pose, np.float64))
         motion.append(np.array([m[0], m[1], m[5]]))
     world.close()
     return SimFuture(rgb=np.stack(rgb), bev=np.stack(bev).astype(np.uint8), crashed=np.asarray(crashed),
-                     on_road=np.asarray(on_road), motion=np.stack(motion)), np.stack(actions)
+                     on_road=np.asarray(on_road), motion=np.stack(motion),
+                     ranges=None if ranges is None else np.stack(ranges).astype(np.float32)), np.stack(actions)
 
 
 class DriveForks:
@@ -151,27 +160,56 @@ class ImaginationScorer:
         dec = decode_latents(self.decoder, latents, steps=self.steps_diffusion, generator=gen,
                              reference=reference_frame(ep.rgb[0]))
         rgb = (dec.rgb[0].permute(0, 1, 3, 4, 2).numpy() * 255.0 + 0.5).astype(np.uint8)  # (K+1, NCAM, H, W, 3)
-        return Future(rgb=rgb, bev=dec.bev[0].numpy().astype(np.uint8)), actions.astype(np.float32)
+        scan = None
+        if getattr(model, "scan_head", None) is not None:  # the range planes the states hold, s_t0 first
+            with torch.no_grad():
+                scan = model.decode_scan(torch.cat([s0[:, None], r.states], 1))[0].numpy()
+        return Future(rgb=rgb, bev=dec.bev[0].numpy().astype(np.uint8), scan=scan), actions.astype(np.float32)
 
     # ------------------------------------------------------------------ baselines and scores
     def baselines(self, ep: RealEpisode, t0: int, sim: SimFuture) -> dict[str, Future]:
-        """frozen: frame t0 repeated; ego_warp: frame t0 moved by the simulator's ego-motion."""
+        """frozen: frame t0 repeated; ego_warp: frame t0 moved by the simulator's ego-motion. With
+        a range scan, the same for the scan's planes in the grid."""
         n = sim.bev.shape[0]
         frozen = Future(rgb=np.repeat(ep.rgb[t0][None], n, 0), bev=np.repeat(ep.bev[t0][None], n, 0))
         warped_rgb = np.stack([np.stack([w(ep.rgb[t0][c], m) for c, w in enumerate(self.camera_warps)])
                                for m in sim.motion])
         warped_bev = np.stack([warp_bev(ep.bev[t0], m, self.sensors.bev) for m in sim.motion])
-        return {"frozen": frozen, "ego_warp": Future(rgb=warped_rgb, bev=warped_bev)}
+        warped = Future(rgb=warped_rgb, bev=warped_bev)
+        if sim.scan is not None:
+            frozen.scan = np.repeat(sim.scan[:1], n, 0)
+            geo = self.model.rssm.geometry
+            with torch.no_grad():
+                first = torch.from_numpy(sim.scan[:1]).expand(n, -1, -1, -1)
+                warped.scan = geo.warp(first, torch.from_numpy(sim.motion.astype(np.float32))).numpy()
+        return {"frozen": frozen, "ego_warp": warped}
+
+    def true_scan(self, sim: SimFuture) -> np.ndarray | None:
+        """The simulator's range scans rasterised into the model's grid (K+1, 3, Gh, Gw), rate in
+        m/s; None unless the model has a scan head and the sensors a range scan."""
+        if sim.ranges is None or getattr(self.model, "scan_head", None) is None:
+            return None
+        r = torch.from_numpy(sim.ranges)
+        with torch.no_grad():
+            planes = self.model.rssm.geometry.range_raster(r[:, 0], r[:, 1], self.model.cfg.range_max_m)
+        planes[:, 2] *= SCAN_RATE_SCALE
+        return planes.numpy()
 
     def score(self, ep: RealEpisode, t0: int, plan: Plan, imagined: Future, sim: SimFuture,
               actions: np.ndarray) -> dict:
         """One fork's record: scores per horizon and predictor, and the collision reading."""
+        sim.scan = self.true_scan(sim)
         futures = {"model": imagined, **self.baselines(ep, t0, sim)}
         scores = {
             label: {name: frame_scores(f.bev[j], sim.bev[j], f.rgb[j], sim.rgb[j], self.sensors.bev)
                     for name, f in futures.items()}
             for label, j in self.horizons.items()
         }
+        if sim.scan is not None:
+            near_rows = self.scan_near_rows()
+            for label, j in self.horizons.items():
+                for name, f in futures.items():
+                    scores[label][name]["scan"] = scan_scores(f.scan[j], sim.scan[j], near_rows)
         footprint = ego_footprint(ep.bev[t0])
         crash = np.flatnonzero(sim.crashed[1:])
         off = np.flatnonzero(~sim.on_road[1:])
@@ -199,6 +237,8 @@ class ImaginationScorer:
                 continue
             rollout = self.warm_up(ep, t0)
             first = {"rgb": ep.rgb[t0], "bev": ep.bev[t0]}
+            if ep.range_scan is not None:
+                first.update(range=ep.range_scan[t0], range_rate=ep.range_rate[t0])
             for plan in plans:
                 world, rng = forks.fork(t0)
                 sim_args = (world, rng, self.suite, ep.appearance, first, self.k)
@@ -214,6 +254,29 @@ class ImaginationScorer:
                     rec["frames"] = {"imagined": imagined, "sim": sim}
                 out.append(rec)
         return out
+
+
+    def scan_near_rows(self) -> int:
+        """The grid rows (from the far end) that lie beyond the BEV's reach ahead: the far field."""
+        g = self.model.cfg.grid
+        bev = self.sensors.bev
+        reach = bev.ego_row * bev.size * bev.resolution
+        return max(0, min(g.rows, int(np.floor((g.ahead_m - reach) / g.cell_m))))
+
+
+SCAN_RATE_SCALE = 10.0  # m/s per unit of ``GridGeometry.range_raster``'s rate plane
+
+
+def scan_scores(pred: np.ndarray, true: np.ndarray, far_rows: int) -> dict:
+    """Counts of one predicted scan raster (3, Gh, Gw) against the simulator's: cells with a
+    return (a prediction's above ½) as intersection and union, over the grid and over its first
+    ``far_rows`` rows (beyond the BEV), and the range rate's absolute error summed over the true
+    return cells (a predictor's rate where it has none is 0)."""
+    p, t = pred[0] > 0.5, true[0] > 0.5
+    err = np.abs(pred[2] - true[2])[t]
+    return {"inter": int((p & t).sum()), "union": int((p | t).sum()),
+            "far_inter": int((p & t)[:far_rows].sum()), "far_union": int((p | t)[:far_rows].sum()),
+            "rate_abs_sum": round(float(err.sum()), 4), "rate_n": int(t.sum())}
 
 
 def _num(x: float) -> float | None:

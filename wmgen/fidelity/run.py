@@ -189,11 +189,19 @@ def summarise_scores(forks: list[dict], label: str, predictor: str) -> dict:
     iou = {name: (float(inter[i] / union[i]) if union[i] else None) for i, name in enumerate(BEV_CLASSES)}
     present = [v for v in iou.values() if v is not None]
     lanes = [r["lane"] for r in rows if r["lane"] is not None]
+    scans = [r["scan"] for r in rows if r.get("scan") is not None]
+    scan = None
+    if scans:  # pooled like the BEV's IoU; the rate error is per true return cell
+        tot = {k: sum(x[k] for x in scans) for k in scans[0]}
+        scan = {"n": len(scans), "iou": _ratio(tot["inter"], tot["union"]),
+                "far_iou": _ratio(tot["far_inter"], tot["far_union"]),
+                "rate_mae_ms": _ratio(tot["rate_abs_sum"], tot["rate_n"]), "return_cells": tot["rate_n"]}
     return {
         "n": len(rows), "iou": iou, "miou": float(np.mean(present)) if present else None,
         "psnr_db": _mean(r["psnr_db"] for r in rows), "ssim": _mean(r["ssim"] for r in rows),
         "lateral_err_m": _mean(r["lateral_err_m"] for r in lanes),
         "heading_err_deg": _mean(r["heading_err_deg"] for r in lanes), "lane_n": len(lanes),
+        "scan": scan,
     }
 
 

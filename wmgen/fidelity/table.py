@@ -45,6 +45,22 @@ def reliability_table(group: dict, label: str) -> list[str]:
     return lines
 
 
+def scan_table(group: dict) -> list[str]:
+    """The range scan in the grid (models with a scan head): return-cell IoU, over the grid and
+    beyond the BEV's reach, and the range rate's error on the true return cells."""
+    first = next(iter(group["horizons"].values()))
+    if first["model"].get("scan") is None:
+        return []
+    lines = ["| horizon | predictor | return IoU, whole grid | return IoU, beyond the BEV | range-rate MAE m/s | true return cells |",
+             "|---|---|---|---|---|---|"]
+    for label, preds in group["horizons"].items():
+        for name, s in preds.items():
+            sc = s["scan"]
+            lines.append(f"| {label} s | {PREDICTOR_NAMES[name]} | {_f(sc['iou'])} | {_f(sc['far_iou'])} | "
+                         f"{_f(sc['rate_mae_ms'], 2)} | {sc['return_cells']} |")
+    return lines
+
+
 def plan_table(summary: dict) -> list[str]:
     """Vehicle IoU per plan and horizon, model beside frozen."""
     plans = [k for k in summary if k.startswith("plan:")]
@@ -78,6 +94,15 @@ def markdown_table(result: dict) -> str:
                        ("pushed", "Forks with a steering override (pushes, lane changes, ram)")):
         if key in summary:
             out += [f"## {title}", "", *scores_table(summary[key]), ""]
+    scan = scan_table(summary["all"])
+    if scan:
+        out += ["## Range scan in the grid", "",
+                ("The model's scan head read from its imagined states against the simulator's scan rasterised "
+                 "into the same cells: a cell holds a return where the predicted probability exceeds ½. "
+                 "The frozen and ego-warp rows move the last real scan as the BEV baselines do."), "", *scan, ""]
+        for key in ("pushed", "not_pushed"):
+            if key in summary:
+                out += [f"With{'' if key == 'pushed' else 'out'} a steering override:", "", *scan_table(summary[key]), ""]
     out += ["## Vehicle IoU per plan", "", *plan_table(summary), "",
             "## Collision forecast", "",
             (f"A collision is read from a BEV sequence when a vehicle pixel comes within {cfg['contact_m']:g} m of "

@@ -57,6 +57,11 @@ class GridConfig:
     # state and copy it (open loop the copy carried most of the acceleration fit, closed loop it is
     # a copy of its own action and it never brakes); the prior still reads them, the policy the speed
     posterior_ego: bool = True
+    # a head decodes the range scan's planes (return, free space, range rate) in every cell from
+    # s_t, a likelihood term of the ELBO (``loss.scan_weight``): the camera and BEV targets ask the
+    # state for nothing beyond the BEV's reach and for no velocities; this asks for the cars out to
+    # the grid's edge and for how fast each closes. Needs the range scan (``range_beams`` > 0)
+    scan_head: bool = False
 
     def __post_init__(self) -> None:
         if self.cell_m <= 0:
@@ -102,6 +107,7 @@ class GridGeometry:
         cols = cfg.side_m - (torch.arange(cfg.cols, dtype=torch.float32) + 0.5) * cfg.cell_m
         x, y = torch.meshgrid(rows, cols, indexing="ij")
         self.centres = torch.stack([x, y], dim=-1)  # (Gh, Gw, 2)
+        self._beam_cache: dict = {}
 
     def normalise(self, xy: torch.Tensor) -> torch.Tensor:
         """Ego points (..., 2) → ``grid_sample`` coordinates (..., 2) = (u across, v down) in
@@ -191,11 +197,19 @@ class GridGeometry:
         rate = torch.zeros_like(count).index_add_(0, index.flatten(), (w * rates).flatten())
         count, rate = count.view(n, c.rows, c.cols), rate.view(n, c.rows, c.cols)
         # free space: the cell's centre is nearer than the return of the beam through it
-        p = self.centres.to(ranges)
-        dist = p.norm(dim=-1)  # (Gh, Gw)
-        beam = torch.round(torch.atan2(p[..., 1], p[..., 0]) % (2 * math.pi) / (2 * math.pi / r)).long() % r
+        dist, beam = self._cell_beams(r, ranges.dtype, ranges.device)
         free = (dist[None] < ranges[:, beam] - 0.5 * c.cell_m).to(ranges.dtype)  # (N, Gh, Gw)
         return torch.stack([count.clamp(max=1.0), free, rate / count.clamp_min(1.0) / 10.0], dim=1)
+
+    def _cell_beams(self, beams: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each cell centre's distance from the ego (Gh, Gw) and the beam through it (Gh, Gw), kept
+        per scan layout: they depend on the grid alone, and deployment rasterises every frame."""
+        key = (beams, dtype, device)
+        if key not in self._beam_cache:
+            p = self.centres.to(dtype=dtype, device=device)
+            angle = torch.atan2(p[..., 1], p[..., 0]) % (2 * math.pi)
+            self._beam_cache[key] = (p.norm(dim=-1), torch.round(angle / (2 * math.pi / beams)).long() % beams)
+        return self._beam_cache[key]
 
     def coordinates(self, dtype=torch.float32) -> torch.Tensor:
         """(2, Gh, Gw): each cell's centre x / ahead_m and y / side_m (position for the convolutions)."""

@@ -118,6 +118,12 @@ class GridEncoder(nn.Module):
     def out_channels(self) -> int:
         return self.cfg.feature_channels + 1 + 3 + 2 + 2  # lifted, seen, range (3), route (2), position (2)
 
+    @property
+    def scan_channels(self) -> slice:
+        """The range planes among the lifted channels: return, free space, range rate / 10 m/s."""
+        f = self.cfg.feature_channels
+        return slice(f + 1, f + 4)
+
     def _lift_points(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, h: int, w: int):
         """``GridGeometry.lift_points``, kept for the last camera rig: the cameras of a drive (and of
         a dataset) do not move, so deployment and training project the cells once."""
@@ -220,6 +226,40 @@ class ConvGaussianHead(nn.Module):
             y = y + self.context(context)[:, :, None, None]
         mean, raw = self.out(self.body(y)).chunk(2, dim=1)
         return Gaussian(flat(mean), flat(F.softplus(raw) + self.min_std))
+
+
+RATE_UNIT = 5.0  # m/s: the scan head's range-rate error is measured in these units
+_RASTER_RATE = 10.0  # m/s per unit of ``GridGeometry.range_raster``'s rate plane
+
+
+class ScanHead(nn.Module):
+    """s_t (N, Cs·Gh·Gw) → the range scan's planes per cell (``GridGeometry.range_raster``): logits of
+    a return and of free space, and the returns' range rate in ``RATE_UNIT``. Two convolutions, so
+    each cell's reading comes from its own and its neighbours' state."""
+
+    def __init__(self, cfg: GridConfig, hidden: int = 32) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.net = nn.Sequential(nn.Conv2d(cfg.state_channels, hidden, 3, padding=1), nn.SiLU(),
+                                 nn.Conv2d(hidden, 3, 1))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self.net(unflat(s, self.cfg.state_channels, self.cfg))
+
+    def loss(self, s: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Mean over cells of the return's and the free space's binary cross-entropy, plus the L1
+        of the range rate over the cells with a return; ``target`` (N, 3, Gh, Gw) the raster."""
+        y = self(s)
+        hit = target[:, 0]
+        bce = F.binary_cross_entropy_with_logits(y[:, :2], target[:, :2])
+        rate = target[:, 2] * (_RASTER_RATE / RATE_UNIT)
+        l1 = (hit * (y[:, 2] - rate).abs()).sum() / hit.sum().clamp_min(1.0)
+        return 2.0 * bce + l1  # two planes' mean: the sum of their per-cell entropies
+
+    def decode(self, s: torch.Tensor) -> torch.Tensor:
+        """(N, 3, Gh, Gw): p(return), p(free space), range rate [m/s]."""
+        y = self(s)
+        return torch.cat([torch.sigmoid(y[:, :2]), y[:, 2:] * RATE_UNIT], 1)
 
 
 class ConvGRU(nn.Module):

@@ -52,6 +52,9 @@ class LossConfig:
     # expert brakes on about one frame in eight, and an L1 fit tends to the median there; 1 = the paper
     brake_weight: float = 1.0
     kl_weight: float = 1.0
+    # weight of the range-scan planes decoded from s_t (grid layout with ``grid.scan_head``): binary
+    # cross-entropy of a return and of free space per cell, L1 of the range rate in 5 m/s units
+    scan_weight: float = 1.0
     kl_dyn: float = 0.5  # weight of KL(sg(q) ‖ p): trains the prior (and, through a_{t-1}, the policy)
     kl_rep: float = 0.01  # weight of KL(q ‖ sg(p)): regularises the posterior
     free_nats: float = 1.0  # the posterior's KL(q ‖ sg(p)) below this per step is not penalised
@@ -84,6 +87,8 @@ class LossConfig:
             raise ValueError(f"loss.free_nats/free_nats_dyn must be >= 0, got {self.free_nats}/{self.free_nats_dyn}")
         if self.kl_applied < 0:
             raise ValueError(f"loss.kl_applied must be >= 0, got {self.kl_applied}")
+        if self.scan_weight < 0:
+            raise ValueError(f"loss.scan_weight must be >= 0, got {self.scan_weight}")
         if not self.brake_weight > 0:
             raise ValueError(f"loss.brake_weight must be > 0, got {self.brake_weight}")
         for name in ("policy_kl_grad", "history_kl_grad"):
@@ -136,6 +141,10 @@ class WorldModelConfig:
             raise ValueError(f"model.latent must be one of {LATENTS}, got {self.latent!r}")
         if not 0.0 <= self.switch_prob <= 1.0:
             raise ValueError(f"model.switch_prob must be in [0, 1], got {self.switch_prob}")
+        if self.latent == "bev" and self.grid.scan_head and self.range_beams == 0:
+            raise ValueError("grid.scan_head decodes the range scan, and this model has none (range_beams = 0): "
+                             "collect the data with a sensor preset that records the range sensor, or drop "
+                             "grid.scan_head")
         if self.latent == "bev" and self.loss.recover_weight > 0:
             raise ValueError("loss.recover_weight > 0 (imagined pushes) needs model.latent = \"vector\"")
 
@@ -171,6 +180,7 @@ OPTIONAL_FIELDS = frozenset({
     "loss.kl_applied", "loss.recover_weight", "loss.recover_horizon", "loss.recover_push",
     "loss.recover_push_frames", "latent", "grid", "bev_resolution", "bev_ego_row", "cameras",
     "range_beams", "range_max_m", "grid.policy_route", "grid.posterior_ego", "loss.brake_weight",
+    "grid.scan_head", "loss.scan_weight",
 })
 """Fields added after the first checkpoints were written: when a config.json lacks one, its
 default reproduces what that older wmgen did. Any other missing field is an error."""
@@ -372,7 +382,7 @@ class WorldModel(nn.Module):
                 "needs each camera's intrinsics and extrinsics (build the config with model_preset(name, sensors))"
             )
         if cfg.latent == "bev":
-            from wmgen.model.grid_rssm import GridEncoder, GridPolicy, GridRSSM
+            from wmgen.model.grid_rssm import GridEncoder, GridPolicy, GridRSSM, ScanHead
 
             self.grid_encoder = GridEncoder(
                 cfg.encoder, cfg.grid, cfg.image_size, cfg.bev_size, cfg.bev_resolution, cfg.bev_ego_row,
@@ -381,6 +391,7 @@ class WorldModel(nn.Module):
             self.rssm = GridRSSM(cfg.grid, self.grid_encoder.out_channels, cfg.encoder.obs_dim,
                                  cfg.rssm.min_std, cfg.rssm.init_std)
             self.policy = GridPolicy(cfg.grid, cfg.policy.hidden_dim, cfg.policy.layers, cfg.bev_size)
+            self.scan_head = ScanHead(cfg.grid) if cfg.grid.scan_head else None
             if cfg.grid.policy_route:
                 from wmgen.model.grid import GridGeometry, raster_grid
 
@@ -388,6 +399,7 @@ class WorldModel(nn.Module):
         else:
             self.rssm = RSSM(cfg.rssm, obs_dim=cfg.encoder.obs_dim)
             self.policy = DrivingPolicy(cfg.policy, cfg.rssm.state_dim, cfg.rssm.history_dim)
+            self.scan_head = None
         self.decoder = build_decoder(cfg.decoder, self.decoder_spec(), cfg.decoder_config)
 
     @property
@@ -587,7 +599,8 @@ class WorldModel(nn.Module):
         lc = self.cfg.loss
         # the posterior (and the dynamics of kl_applied) see the action that was applied; the
         # policy imitates the expert's (they differ only on disturbed or noised frames)
-        rollout = self.observe(self.encode(batch), batch.get("applied_action", batch["action"]), generator=generator)
+        obs = self.encode(batch)
+        rollout = self.observe(obs, batch.get("applied_action", batch["action"]), generator=generator)
         z, rgb, bev = rollout.latents, batch["rgb"], batch["bev"]
         t_len = z.shape[1]
         if lc.decode_frames is not None and lc.decode_frames < t_len:
@@ -602,6 +615,10 @@ class WorldModel(nn.Module):
         terms = dict(terms)
         terms["action"] = lc.action_weight * self.action_l1(rollout.actions, batch["action"])
         total = total + terms["action"]
+        if self.scan_head is not None:
+            target = obs.lifted[:, :, self.grid_encoder.scan_channels]  # every frame: the head is cheap
+            terms["scan"] = lc.scan_weight * self.scan_head.loss(rollout.states.flatten(0, 1), target.flatten(0, 1))
+            total = total + terms["scan"]
         if rollout.prior is not None:
             q, p = rollout.posterior, rollout.prior
             # the grid's KL is summed over each cell's channels and averaged over the cells, as the
@@ -785,6 +802,17 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def decode(self, rollout: Rollout, **options) -> DecodedFrames:
         return self.decoder.decode(rollout.latents, **options)
+
+    def decode_scan(self, states: torch.Tensor) -> torch.Tensor:
+        """The range-scan planes a ``grid.scan_head`` model reads from its states (..., S) →
+        (..., 3, Gh, Gw): the probability of a return in each cell, of free space, and the range
+        rate [m/s] of the cell's returns (positive: moving away). Posterior or imagined states alike."""
+        if self.scan_head is None:
+            raise ValueError("this model has no range-scan head (grid.scan_head); train one with "
+                             "--set grid.scan_head=true on data that records the range scan")
+        g = self.cfg.grid
+        return self.scan_head.decode(states.reshape(-1, self.cfg.state_dim)).reshape(
+            *states.shape[:-1], 3, g.rows, g.cols)
 
     # ------------------------------------------------------------------ folders
 
