@@ -78,6 +78,15 @@ def test_the_dynamics_kl_alone_trains_the_policy_through_its_action(trained, tin
 
     assert policy_grad() > 0  # only the KL is left, and it reaches the policy
     assert policy_grad(policy_kl_grad=0.0) == 0.0
+    # a pushed transition does not teach the policy the push: every frame pushed, no KL is left
+    assert policy_grad(policy_kl_grad=1.0) > 0
+    clean = model.policy_loss(batch)[1]["kl_raw"]
+    pushed = dict(batch, applied_action=batch["action"].clone())
+    pushed["applied_action"][:, :, 0] += 0.6
+    assert "kl" not in model.policy_loss(pushed)[1]
+    one = dict(batch, applied_action=batch["action"].clone())
+    one["applied_action"][:, 2, 0] += 0.6  # one push: the others still count
+    assert 0 < model.policy_loss(one)[1]["kl_raw"] and model.policy_loss(one)[1]["kl_raw"] != clean
     model.cfg = replace(model.cfg, mode="bc")
     assert "kl" not in model.policy_loss(batch)[1]
 

@@ -351,6 +351,9 @@ class Rollout:
 
 BRAKING = -0.1
 """An expert acceleration below this is a braking frame (``loss.brake_weight``)."""
+PUSHED_STEER = 0.25
+"""A frame whose applied steering is this far from the expert's was pushed: a disturbance (20-45°
+= 0.44-1.0 in action units), not DART noise (σ a few hundredths)."""
 
 
 def _scale_grad(x: torch.Tensor, k: float) -> torch.Tensor:
@@ -686,6 +689,14 @@ class WorldModel(nn.Module):
             prior = self.rssm.prior(r.histories[:, 1:].flatten(0, 1), a_prev)
             per = 1.0
         kl = per * gaussian_kl(q, prior)
+        # a pushed transition was made by the push, not by the policy's action: the KL would teach
+        # the policy to steer as the push did, so only the transitions the expert drove count
+        applied = batch.get("applied_action", batch["action"])
+        driven = ((applied - batch["action"])[:, :-1, 0].abs() <= PUSHED_STEER).flatten()
+        if not driven.all():
+            kl = kl[driven]
+        if kl.numel() == 0:
+            return terms["action"], terms
         terms["kl"] = weight * kl.clamp(min=lc.free_nats_dyn).mean()
         terms["kl_raw"] = kl.mean().detach()
         return terms["action"] + terms["kl"], terms
