@@ -5,9 +5,8 @@ that asks the state to hold a car, reaches 24–32 m. The range scan marks the f
 lifted grid input; whether the posterior passes it on to the state the policy reads is what this
 probe measures. Targets: the distance along the ego's heading to the nearest return of the scan's
 forward beams (±3°), and that return's range rate (what IDM's braking follows besides the gap).
-Ridge probes (``probe_latent``'s fit, each target its own strength; for the rate an MLP probe
-too) from the grid cells ahead of the ego in a corridor of ``--columns`` cells, one feature set
-at a time:
+Ridge probes (``probe_latent``'s fit, each target its own strength) from the grid cells ahead of
+the ego in a corridor of ``--columns`` cells, one feature set at a time:
 
 * ``lifted scan`` — the range planes of the grid input (no learned weights: the cue as given);
 * ``s`` — the posterior mean s_t in those cells; ``s+H`` — with the history H̃_t the policy reads.
@@ -33,7 +32,7 @@ from wmgen.fileio import atomic_write_json
 from wmgen.model.pretrained import load_world_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling probe's ridge fit
-from probe_latent import _fit, _predict, mlp_probe, r2
+from probe_latent import _fit, _predict, r2
 
 FORWARD_DEG = 3.0
 
@@ -97,9 +96,7 @@ def probe(train: dict, test: dict, near_m: float, far_m: float) -> tuple[dict, f
             lams.append(lam)
         pred = np.stack(pred, 1)
         score = r2(yte, pred)
-        mlp = mlp_probe(xtr, ytr[:, 1:], xte, yte[:, 1:])  # is the rate there, if not linearly?
         rows[name] = {"distance_r2": float(score[0]), "closing_rate_r2": float(score[1]),
-                      "closing_rate_r2_mlp": float(mlp["r2"][0]),
                       "far_distance_mae_m": float(np.abs(pred[far, 0] - yte[far, 0]).mean()),
                       "far_closing_rate_r2": float(r2(yte[far, 1:], pred[far, 1:])[0]),
                       "ridge": lams[0], "ridge_rate": lams[1], "dims": int(train[name].shape[1])}
@@ -130,8 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     rows, base, counts = probe(train, test, args.near_m, far_m)
     for name, r in rows.items():
         print(f"{name:12s} distance R² {r['distance_r2']:.3f}, MAE beyond {args.near_m:.0f} m {r['far_distance_mae_m']:.1f} m; "
-              f"range rate R² {r['closing_rate_r2']:.3f} (beyond {args.near_m:.0f} m {r['far_closing_rate_r2']:.3f}, "
-              f"MLP {r['closing_rate_r2_mlp']:.3f}); "
+              f"range rate R² {r['closing_rate_r2']:.3f} (beyond {args.near_m:.0f} m {r['far_closing_rate_r2']:.3f}); "
               f"{r['dims']} features")
     print(f"{'constant':12s} R² 0, MAE beyond {args.near_m:.0f} m {base:.1f} m")
     result = {"checkpoint": str(meta["path"]), "args": vars(args), "probes": rows, "constant_far_mae_m": base,

@@ -274,5 +274,4 @@ def test_far_cue_reads_the_forward_return_and_probes_each_feature_set(tiny_datas
     assert rows["s"]["distance_r2"] < 0.1 and rows["s"]["far_distance_mae_m"] > 5 * rows["lifted scan"]["far_distance_mae_m"]
     assert 0 < counts["test_frames_leader_beyond_bev"] < counts["test_frames_leader_in_grid"] < 200
     assert base > rows["lifted scan"]["far_distance_mae_m"]
-    assert rows["lifted scan"]["closing_rate_r2"] > 0.9 and rows["lifted scan"]["closing_rate_r2_mlp"] > 0.5
-    assert rows["s"]["closing_rate_r2"] < 0.1 and rows["s"]["closing_rate_r2_mlp"] < 0.3
+    assert rows["lifted scan"]["closing_rate_r2"] > 0.9 and rows["s"]["closing_rate_r2"] < 0.1
