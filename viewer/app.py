@@ -528,10 +528,9 @@ class ViewerSession:
         real = None
         ep = st.episode
         if ep.range_scan is not None and rec.t < ep.frames:
-            planes = model.rssm.geometry.range_raster(torch.from_numpy(ep.range_scan[rec.t][None]),
-                                                      torch.from_numpy(ep.range_rate[rec.t][None]),
-                                                      model.cfg.range_max_m)[0].numpy()
-            planes[2] *= 10.0  # the raster keeps the rate in 10 m/s units
+            planes = model.rssm.geometry.scan_planes(torch.from_numpy(ep.range_scan[rec.t][None]),
+                                                     torch.from_numpy(ep.range_rate[rec.t][None]),
+                                                     model.cfg.range_max_m)[0].numpy()
             real = fr.colour_scan(planes, ego)
         return {"decoded_scan": fr.colour_scan(decoded, ego), "real_scan": real}
 

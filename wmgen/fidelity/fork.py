@@ -191,9 +191,7 @@ class ImaginationScorer:
             return None
         r = torch.from_numpy(sim.ranges)
         with torch.no_grad():
-            planes = self.model.rssm.geometry.range_raster(r[:, 0], r[:, 1], self.model.cfg.range_max_m)
-        planes[:, 2] *= SCAN_RATE_SCALE
-        return planes.numpy()
+            return self.model.rssm.geometry.scan_planes(r[:, 0], r[:, 1], self.model.cfg.range_max_m).numpy()
 
     def score(self, ep: RealEpisode, t0: int, plan: Plan, imagined: Future, sim: SimFuture,
               actions: np.ndarray) -> dict:
@@ -262,9 +260,6 @@ class ImaginationScorer:
         bev = self.sensors.bev
         reach = bev.ego_row * bev.size * bev.resolution
         return max(0, min(g.rows, int(np.floor((g.ahead_m - reach) / g.cell_m))))
-
-
-SCAN_RATE_SCALE = 10.0  # m/s per unit of ``GridGeometry.range_raster``'s rate plane
 
 
 def scan_scores(pred: np.ndarray, true: np.ndarray, far_rows: int) -> dict:

@@ -33,6 +33,7 @@ WHEELBASE_M = 5.0  # highway-env's vehicle length: the bicycle's wheelbase
 MAX_STEERING_RAD = math.pi / 4  # steering action 1 = 45° front-wheel angle
 ACCELERATION_RANGE = 5.0  # acceleration action 1 = 5 m/s²
 MAX_SPEED = 40.0  # m/s, highway-env's Vehicle.MAX_SPEED
+RATE_PLANE_UNIT = 10.0  # m/s per unit of ``range_raster``'s range-rate plane
 
 
 @dataclass(frozen=True)
@@ -199,7 +200,13 @@ class GridGeometry:
         # free space: the cell's centre is nearer than the return of the beam through it
         dist, beam = self._cell_beams(r, ranges.dtype, ranges.device)
         free = (dist[None] < ranges[:, beam] - 0.5 * c.cell_m).to(ranges.dtype)  # (N, Gh, Gw)
-        return torch.stack([count.clamp(max=1.0), free, rate / count.clamp_min(1.0) / 10.0], dim=1)
+        return torch.stack([count.clamp(max=1.0), free, rate / count.clamp_min(1.0) / RATE_PLANE_UNIT], dim=1)
+
+    def scan_planes(self, ranges: torch.Tensor, rates: torch.Tensor, max_range: float) -> torch.Tensor:
+        """``range_raster`` with the rate plane in m/s (the scan head's decoded units)."""
+        planes = self.range_raster(ranges, rates, max_range)
+        planes[:, 2] *= RATE_PLANE_UNIT
+        return planes
 
     def _cell_beams(self, beams: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
         """Each cell centre's distance from the ego (Gh, Gw) and the beam through it (Gh, Gw), kept

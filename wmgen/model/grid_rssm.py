@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from wmgen.model.encoder import SPEED_SCALE, EncoderConfig, PerceptionEncoder
-from wmgen.model.grid import GridConfig, GridGeometry, bev_points
+from wmgen.model.grid import RATE_PLANE_UNIT, GridConfig, GridGeometry, bev_points
 from wmgen.model.policy import relu_mlp
 from wmgen.model.rssm import Gaussian, _call
 
@@ -229,7 +229,6 @@ class ConvGaussianHead(nn.Module):
 
 
 RATE_UNIT = 5.0  # m/s: the scan head's range-rate error is measured in these units
-_RASTER_RATE = 10.0  # m/s per unit of ``GridGeometry.range_raster``'s rate plane
 
 
 class ScanHead(nn.Module):
@@ -252,7 +251,7 @@ class ScanHead(nn.Module):
         y = self(s)
         hit = target[:, 0]
         bce = F.binary_cross_entropy_with_logits(y[:, :2], target[:, :2])
-        rate = target[:, 2] * (_RASTER_RATE / RATE_UNIT)
+        rate = target[:, 2] * (RATE_PLANE_UNIT / RATE_UNIT)
         l1 = (hit * (y[:, 2] - rate).abs()).sum() / hit.sum().clamp_min(1.0)
         return 2.0 * bce + l1  # two planes' mean: the sum of their per-cell entropies
 
