@@ -511,7 +511,7 @@ class ViewerSession:
     @property
     def has_scan(self) -> bool:
         """Whether the model reads a range scan back from its states (``grid.scan_head``)."""
-        return getattr(self.model, "scan_head", None) is not None
+        return self.model.scan_head is not None
 
     @torch.no_grad()
     def scan(self, i: int | None = None) -> dict:

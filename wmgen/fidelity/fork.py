@@ -161,7 +161,7 @@ class ImaginationScorer:
                              reference=reference_frame(ep.rgb[0]))
         rgb = (dec.rgb[0].permute(0, 1, 3, 4, 2).numpy() * 255.0 + 0.5).astype(np.uint8)  # (K+1, NCAM, H, W, 3)
         scan = None
-        if getattr(model, "scan_head", None) is not None:  # the range planes the states hold, s_t0 first
+        if model.scan_head is not None:  # the range planes the states hold, s_t0 first
             with torch.no_grad():
                 scan = model.decode_scan(torch.cat([s0[:, None], r.states], 1))[0].numpy()
         return Future(rgb=rgb, bev=dec.bev[0].numpy().astype(np.uint8), scan=scan), actions.astype(np.float32)
@@ -187,7 +187,7 @@ class ImaginationScorer:
     def true_scan(self, sim: SimFuture) -> np.ndarray | None:
         """The simulator's range scans rasterised into the model's grid (K+1, 3, Gh, Gw), rate in
         m/s; None unless the model has a scan head and the sensors a range scan."""
-        if sim.ranges is None or getattr(self.model, "scan_head", None) is None:
+        if sim.ranges is None or self.model.scan_head is None:
             return None
         r = torch.from_numpy(sim.ranges)
         with torch.no_grad():
