@@ -5,8 +5,13 @@
 #   research/ablation.sh train wm|bc NAME [--seed N] [--set KEY=VALUE ...]
 #       the shipped command of that mode (checkpoints/README.md) plus the extra flags,
 #       2000 steps into runs/ablations/NAME; run it again after a kill and it resumes
+#   research/ablation.sh train grid-wm|grid-bc NAME [--seed N] [--set KEY=VALUE ...]
+#       the scene-grid recipe: the joint run (small-bev with the range-scan term, 1500 steps on
+#       DATA, the extra flags) into runs/ablations/NAME-joint, then the policy stage on the pushed
+#       drives of PUSH_DATA (brake weight 4) into runs/ablations/NAME; evaluate
+#       runs/ablations/NAME/step_001500
 #   research/ablation.sh eval CHECKPOINT NAME
-#       the study's five conditions (clean, push, heldout, heldout-push, intersection) into
+#       the study's six conditions (clean, push, heldout, heldout-push, intersection, traffic) into
 #       research/results/ablations/NAME-<condition>.json; finished conditions are kept
 #   research/ablation.sh compare BASE NAME
 #       paired driving score and recovery, NAME against BASE, per condition; BASE or NAME
@@ -24,8 +29,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 W=${WMGEN:-.venv/bin/wmgen}
 DATA=${DATA:-data/small256}
+PUSH_DATA=${PUSH_DATA:-data/small128-push}   # the grid recipe's stage: drives the expert recovers from pushes
 RESULTS=research/results/ablations
-CONDITIONS="clean push heldout heldout-push intersection"
+CONDITIONS="clean push heldout heldout-push intersection traffic"
 PUSH="30@100:3,-30@200:3"   # the study's pushes: 30° left at 10 s, right at 20 s, 3 frames each
 COMMON="--seeds 3 --episodes 2 --steps 300 --workers ${WORKERS:-2} --quiet"
 
@@ -53,9 +59,27 @@ case $cmd in
     case $mode in
       wm) flags="--set loss.kl_weight=0.1 --set loss.kl_rep=0.001 --set loss.history_kl_grad=0" ;;
       bc) flags="" ;;
-      *) echo "ablation.sh: mode must be wm or bc, not '$mode'" >&2; exit 2 ;;
+      grid-wm|grid-bc) ;;
+      *) echo "ablation.sh: mode must be wm, bc, grid-wm or grid-bc, not '$mode'" >&2; exit 2 ;;
     esac
     [ -d "$DATA" ] || { echo "ablation.sh: no dataset $DATA; collect it with the command in checkpoints/README.md or set DATA=" >&2; exit 1; }
+    if [[ $mode == grid-* ]]; then
+      m=${mode#grid-} seed=0 prev=""
+      for arg in "$@"; do [ "$prev" = --seed ] && seed=$arg; prev=$arg; done
+      [ -d "$PUSH_DATA" ] || { echo "ablation.sh: no pushed drives $PUSH_DATA; collect them with the command in checkpoints/README.md or set PUSH_DATA=" >&2; exit 1; }
+      joint=runs/ablations/$name-joint out=runs/ablations/$name
+      if [ ! -f "$joint/step_001500/config.json" ]; then
+        resume=""; compgen -G "$joint/step_*" > /dev/null && resume=--resume
+        # shellcheck disable=SC2086
+        $W train --data "$DATA" --out "$joint" --preset small-bev --mode "$m" --steps 1500 --seed 0 \
+          --checkpoint-every 100 --set grid.scan_head=true "$@" $resume
+      fi
+      resume=""; compgen -G "$out/step_*" > /dev/null && resume=--resume
+      # shellcheck disable=SC2086
+      $W train --data "$PUSH_DATA" --out "$out" --stage policy --init "$joint/step_001500" --mode "$m" \
+        --seed "$seed" --set loss.brake_weight=4 $resume
+      exit 0
+    fi
     out=runs/ablations/$name
     resume=""
     compgen -G "$out/step_*" > /dev/null && resume=--resume
@@ -78,6 +102,7 @@ case $cmd in
         heldout) extra="--appearance heldout" ;;
         heldout-push) extra="--appearance heldout --disturb $PUSH" ;;
         intersection) extra="--scenarios intersection" ;;
+        traffic) extra="--scenarios highway-dense,racetrack-slow" ;;
       esac
       # shellcheck disable=SC2086
       $W eval --checkpoint "$ck" $COMMON $extra --out "$f" > /dev/null

@@ -187,6 +187,33 @@ def test_the_kl_reaches_the_policy_through_the_warp():
     assert grads and sum(grads) > 0
 
 
+def test_the_joint_dynamics_kl_leaves_pushed_transitions_out():
+    model = _model(switch_prob=0.0)
+    batch = _batch(model, t=5)
+    batch["speed"][:] = 25.0
+
+    def kl_into_policy(b: dict) -> float:
+        model.zero_grad(set_to_none=True)
+        terms = model.loss(b, torch.Generator().manual_seed(0))[1]
+        terms["kl"].backward()
+        return sum(float(p.grad.abs().sum()) for p in model.policy.parameters() if p.grad is not None)
+
+    assert kl_into_policy(batch) > 0
+    # every a_{t-1} pushed: no transition the policy drove is left, so the KL cannot reach it
+    pushed = dict(batch, applied_action=batch["action"].clone())
+    pushed["applied_action"][..., 0] = torch.where(batch["action"][..., 0] > 0, -0.5, 0.5)
+    assert kl_into_policy(pushed) == 0.0
+    # one push: the other transitions still train the policy; DART-sized noise changes no mask
+    one = dict(batch, applied_action=batch["action"].clone())
+    one["applied_action"][:, 1, 0] = -one["applied_action"][:, 1, 0].sign()
+    assert kl_into_policy(one) > 0
+    noised = dict(batch, applied_action=batch["action"] + 0.05)
+    from wmgen.model.world_model import pushed_transitions
+
+    assert not pushed_transitions(noised).any() and pushed_transitions(one)[:, 2].all()
+    assert pushed_transitions(one).sum() == 2  # frame 2, of each episode, followed the push
+
+
 def test_grid_checkpoint_save_load_round_trip(tmp_path):
     from wmgen.training.checkpoint import load_model, save_checkpoint
 
@@ -338,26 +365,24 @@ def test_colour_scan_draws_returns_by_their_range_rate():
     assert img[2, 0].tolist() == [255, 255, 255] and img[3, 1].tolist() == [60, 200, 90]
 
 
-def test_the_small_bev_preset_is_the_shipped_grid_models_config():
-    """`wmgen train --preset small-bev` builds exactly checkpoints/small-bev-wm's network and loss."""
+@pytest.mark.parametrize("name, mode", [("small-bev-wm", "wm"), ("small-bev-bc", "bc")])
+def test_the_small_bev_preset_is_the_shipped_grid_models_config(name, mode):
+    """`wmgen train --preset small-bev` + the policy stage build exactly the shipped grid models."""
     import json
+    from dataclasses import replace
     from pathlib import Path
 
     from wmgen.sim.config import SensorConfig
 
-    path = Path(__file__).resolve().parents[1] / "checkpoints" / "small-bev-wm" / "config.json"
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / name / "config.json"
     if not path.is_file():
         pytest.skip(f"{path} is not in this checkout")
     saved = json.loads(path.read_text())
     shipped = WorldModelConfig.from_dict(saved["model"])
-    # the shipped model predates the route-reading policy and the ego-free posterior:
-    # checkpoints/README.md trains it with `--set grid.policy_route=false grid.posterior_ego=true`
     preset = model_preset("small-bev", SensorConfig.from_dict(saved["sensors"]))
-    assert preset.grid.policy_route and not shipped.grid.policy_route
-    assert not preset.grid.posterior_ego and shipped.grid.posterior_ego
-    from dataclasses import replace
-
-    assert replace(preset, grid=replace(preset.grid, policy_route=False, posterior_ego=True)) == shipped
+    assert preset.grid.scan_head and preset.grid.policy_route and not preset.grid.posterior_ego
+    # checkpoints/README.md: the joint run in `--mode MODE`, then the stage with `--set loss.brake_weight=4`
+    assert replace(preset, mode=mode, loss=replace(preset.loss, brake_weight=4.0)) == shipped
 
 
 def test_the_route_raster_moves_with_the_ego():

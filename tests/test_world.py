@@ -193,3 +193,36 @@ def test_intersection_does_not_retune_other_traffic():
     before = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
     _world("intersection", 0)
     assert (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == before
+
+
+def test_held_out_traffic_is_out_of_training_and_denser_or_slower():
+    from wmgen.sim.scenarios import HELD_OUT_TRAFFIC
+
+    assert set(HELD_OUT_TRAFFIC) <= set(SCENARIOS) and not set(HELD_OUT_TRAFFIC) & set(training_scenarios())
+    dense = [SCENARIOS["highway-dense"].make_config(s) for s in range(10)]
+    train = [SCENARIOS["highway"].make_config(s) for s in range(10)]
+    assert min(c["vehicles_count"] for c in dense) > max(c["vehicles_count"] for c in train)
+    assert min(c["vehicles_density"] for c in dense) > max(c["vehicles_density"] for c in train)
+    assert all(c["wmgen_slow_leader"] is None for c in train)
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_the_slow_leader_is_ahead_in_the_egos_lane_and_stays_slow(seed):
+    w = _world("racetrack-slow", seed)
+    leader_cfg = w.slow_leader
+    assert 25.0 <= leader_cfg["gap_m"] <= 40.0 and 3.0 <= leader_cfg["speed"] <= 5.0
+    leader = min((v for v in w.road.vehicles if v is not w.ego), key=lambda v: abs(v.speed - leader_cfg["speed"]))
+    assert leader.speed == pytest.approx(leader_cfg["speed"]) and not leader.enable_lane_change
+    # gap_m along the ego's route, so the straight-line distance is at most that
+    dist = float(np.linalg.norm(leader.position - w.ego.position))
+    assert leader_cfg["gap_m"] * 0.8 < dist <= leader_cfg["gap_m"] + 1e-6
+    assert leader.lane_index[2] == w.ego.lane_index[2]  # the ego's lane, continued along the circuit
+    # no other car within 15 m of it, and it is still slow 5 s later while the ego holds still
+    assert all(np.linalg.norm(v.position - leader.position) > 15.0 for v in w.road.vehicles if v not in (leader, w.ego))
+    for _ in range(50):
+        w.step([0.0, -1.0])
+    assert leader.speed < leader_cfg["speed"] + 0.5
+    # the same seed places it the same way, and a fork carries it
+    again = _world("racetrack-slow", seed)
+    assert again.slow_leader == leader_cfg
+    assert any(abs(v.speed - leader.speed) < 1e-9 for v in w.fork().road.vehicles)

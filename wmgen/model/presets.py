@@ -22,7 +22,7 @@ from wmgen.model.policy import PolicyConfig
 from wmgen.model.rssm import RSSMConfig
 from wmgen.model.vit import ViTConfig
 from wmgen.model.world_model import LossConfig, WorldModelConfig
-from wmgen.sim.config import BEV_CLASSES, SensorConfig
+from wmgen.sim.config import BEV_CLASSES, SENSOR_PRESETS, SensorConfig
 
 MODEL_PRESETS: dict[str, WorldModelConfig] = {
     "tiny": WorldModelConfig(
@@ -79,8 +79,12 @@ MODEL_PRESETS["tiny-bev"] = replace(
                     posterior_ego=False),
     decoder_config={"style_dim": 32, "base_channels": 32, "min_channels": 16, "grid_channels": 8},
 )
+# small-bev's state also holds the range scan (grid.scan_head): its term asks the state for the car
+# the expert brakes for, beyond the BEV's reach, and for its closing speed (docs/scene-grid.md).
+# The scan's beams and reach are the small sensors' until a dataset's sensors replace them.
 MODEL_PRESETS["small-bev"] = replace(
-    MODEL_PRESETS["small"], latent="bev", grid=GridConfig(policy_route=True, posterior_ego=False), loss=_GRID_LOSS,
+    MODEL_PRESETS["small"], latent="bev", grid=GridConfig(policy_route=True, posterior_ego=False, scan_head=True),
+    loss=_GRID_LOSS, range_beams=SENSOR_PRESETS["small"].range.beams, range_max_m=SENSOR_PRESETS["small"].range.max_range_m,
     rssm=replace(MODEL_PRESETS["small"].rssm, init_std=0.2),
     decoder_config={"style_dim": 96, "base_channels": 64, "min_channels": 16, "grid_channels": 32,
                     "skip": True, "equalized_lr": False, "data_prior": True, "appearance_dim": 8},

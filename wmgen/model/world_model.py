@@ -356,6 +356,14 @@ PUSHED_STEER = 0.25
 = 0.44-1.0 in action units), not DART noise (σ a few hundredths)."""
 
 
+def pushed_transitions(batch: dict) -> torch.Tensor:
+    """(B, T) bool: whether frame t was reached by a pushed a_{t-1} (applied steering more than
+    ``PUSHED_STEER`` from the expert's); frame 0 has no action before it in the window."""
+    applied = batch.get("applied_action", batch["action"])
+    pushed = (applied - batch["action"])[:, :-1, 0].abs() > PUSHED_STEER
+    return torch.cat([torch.zeros_like(pushed[:, :1]), pushed], 1)
+
+
 def _scale_grad(x: torch.Tensor, k: float) -> torch.Tensor:
     """x with its gradient scaled by k (the value is unchanged)."""
     if k == 1.0 or not x.requires_grad:
@@ -629,7 +637,12 @@ class WorldModel(nn.Module):
             per = 1.0 / self.cfg.grid.cells if self.grid else 1.0
             kl_dyn = per * gaussian_kl(q.detach(), p)  # (B, T)
             kl_rep = per * gaussian_kl(q, p.detach())  # (B, T)
-            kl = lc.kl_dyn * kl_dyn.clamp(min=lc.free_nats_dyn).mean() + lc.kl_rep * kl_rep.clamp(min=lc.free_nats).mean()
+            dyn = kl_dyn.clamp(min=lc.free_nats_dyn)
+            # the prior steps by the policy's a_{t-1}; after a pushed a_{t-1} the posterior shows the
+            # push, and the dynamics KL would teach the policy to steer as the push did
+            driven = pushed_transitions(batch).logical_not()
+            dyn = dyn.mean() if driven.all() else (dyn * driven).sum() / driven.sum().clamp(min=1)
+            kl = lc.kl_dyn * dyn + lc.kl_rep * kl_rep.clamp(min=lc.free_nats).mean()
             if rollout.prior_applied is not None:
                 kl = kl + lc.kl_applied * per * gaussian_kl(q.detach(), rollout.prior_applied).mean()
             terms["kl"] = lc.kl_weight * kl
@@ -691,8 +704,7 @@ class WorldModel(nn.Module):
         kl = per * gaussian_kl(q, prior)
         # a pushed transition was made by the push, not by the policy's action: the KL would teach
         # the policy to steer as the push did, so only the transitions the expert drove count
-        applied = batch.get("applied_action", batch["action"])
-        driven = ((applied - batch["action"])[:, :-1, 0].abs() <= PUSHED_STEER).flatten()
+        driven = pushed_transitions(batch)[:, 1:].logical_not().flatten()
         if not driven.all():
             kl = kl[driven]
         if kl.numel() == 0:

@@ -9,7 +9,8 @@ how long a drive lasts.
 ``in_training`` follows the product rule: a scenario whose privileged expert
 crashes in more than 5 % of drives stays out of the training data until fixed.
 The numbers quoted in the descriptions come from ``benchmarks/bench_expert.py``
-(20 drives x 30 s, seeds 1000+, see ``benchmarks/results/expert.md``).
+(20 drives x 30 s, seeds 1000+, see ``benchmarks/results/expert.md``; the held-out traffic's in
+``benchmarks/results/expert-heldout-traffic/expert.md``).
 """
 
 from __future__ import annotations
@@ -73,13 +74,15 @@ class ScenarioSpec:
     def make_config(self, seed: int) -> dict:
         """The highway-env config for ``seed`` (deterministic).
 
-        Besides highway-env's own keys it holds ``"env_id"`` (the environment to make)
-        and ``"wmgen_destination"`` (route destination node or None); ``DrivingWorld``
-        removes both before handing the config to highway-env.
+        Besides highway-env's own keys it holds ``"env_id"`` (the environment to make),
+        ``"wmgen_destination"`` (route destination node or None) and ``"wmgen_slow_leader"``
+        (None, or ``{"gap_m", "speed"}``: a car placed that far ahead on the ego's route, driving
+        that slowly in its lane); ``DrivingWorld`` removes them before handing the config to
+        highway-env.
         """
         rng = np.random.default_rng([seed, 0x5CE7A])  # independent of highway-env's own RNG
         cfg = _base_config()
-        cfg.update({"env_id": self.env_id, "wmgen_destination": self.destination})
+        cfg.update({"env_id": self.env_id, "wmgen_destination": self.destination, "wmgen_slow_leader": None})
         cfg.update(self.make_config_fn(rng))
         return cfg
 
@@ -132,6 +135,29 @@ def _racetrack(rng: np.random.Generator) -> dict:
     if env_id == "racetrack-oval-v0":
         cfg.update({"length": float(rng.uniform(100.0, 200.0)), "no_lanes": int(rng.integers(2, 4))})
     return cfg
+
+
+def _highway_dense(rng: np.random.Generator) -> dict:
+    # about twice the training highway's traffic per lane: 50-60 cars at density 2-2.5 on 3-4 lanes
+    return {
+        "lanes_count": int(rng.integers(3, 5)),
+        "vehicles_count": int(rng.integers(50, 61)),
+        "vehicles_density": float(rng.uniform(2.0, 2.5)),
+        "initial_lane_id": None,
+        "ego_spacing": 2,
+    }
+
+
+def _racetrack_slow(rng: np.random.Generator) -> dict:
+    # the two-lane circuit with a car 25-40 m ahead in the ego's lane at 3-5 m/s that never changes
+    # lane: the ego must brake behind it or overtake; training's slow cars drive 6-9 m/s
+    return {
+        "env_id": "racetrack-v0",
+        "other_vehicles": int(rng.integers(1, 4)),
+        "terminate_off_road": False,
+        "speed_limit": 10.0,
+        "wmgen_slow_leader": {"gap_m": float(rng.uniform(25.0, 40.0)), "speed": float(rng.uniform(3.0, 5.0))},
+    }
 
 
 def _intersection(rng: np.random.Generator) -> dict:
@@ -228,8 +254,40 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         make_config_fn=_intersection,
         destination="o1",  # per-seed choice overrides this
     ),
+    "highway-dense": ScenarioSpec(
+        name="highway-dense",
+        env_id="highway-v0",
+        description=(
+            "Held-out traffic: the highway with about twice the training traffic (3-4 lanes, 50-60 cars "
+            "at density 2-2.5). No training drive is this dense. "
+            "Expert benchmark: 1/20 crashes, 0/20 off-road, 16.5 m/s."
+        ),
+        route="The lane the ego is in, continued straight ahead (no destination).",
+        in_training=False,
+        target_speed=25.0,
+        yield_rule=False,
+        make_config_fn=_highway_dense,
+    ),
+    "racetrack-slow": ScenarioSpec(
+        name="racetrack-slow",
+        env_id="racetrack-v0",
+        description=(
+            "Held-out traffic: the two-lane racetrack with a slow car (3-5 m/s, never changing lane) "
+            "placed 25-40 m ahead in the ego's lane, besides 1-3 other cars; the training circuits' "
+            "cars drive 6-9 m/s. Expert benchmark: 0/20 crashes, 1/20 off-road, 9.7 m/s (it overtakes)."
+        ),
+        route="The lane the ego is in, continued around the circuit (no destination).",
+        in_training=False,
+        target_speed=10.0,
+        yield_rule=False,
+        make_config_fn=_racetrack_slow,
+    ),
 }
 """Every scenario by name."""
+
+HELD_OUT_TRAFFIC = ("highway-dense", "racetrack-slow")
+"""Scenarios whose traffic no training drive saw: the closed-loop rows beside the training
+distribution (``wmgen eval --scenarios highway-dense,racetrack-slow``)."""
 
 
 def get_scenario(name: str) -> ScenarioSpec:

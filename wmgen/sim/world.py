@@ -109,6 +109,7 @@ class DrivingWorld:
         cfg = self.spec.make_config(self.seed)
         self.env_id: str = cfg.pop("env_id")
         self.destination: str | None = cfg.pop("wmgen_destination")
+        self.slow_leader: dict | None = cfg.pop("wmgen_slow_leader", None)
         self.config = cfg
         self.env = None
         self._road_geometry: RoadGeometry | None = None
@@ -128,6 +129,21 @@ class DrivingWorld:
         self._vehicle_ids = {}
         self._lane_samples = {}
         self._route = self._plan_route(self.ego.lane_index)
+        if self.slow_leader is not None:
+            self._place_slow_leader(self.slow_leader["gap_m"], self.slow_leader["speed"])
+
+    def _place_slow_leader(self, gap_m: float, speed: float) -> None:
+        """A car ``gap_m`` ahead of the ego along its route, at ``speed`` m/s in its lane for good
+        (IDM, no lane changes); traffic within 15 m of that spot is removed so nothing overlaps."""
+        lane, s = None, 0.0
+        for lane, s0, s1 in self.route_lanes(ahead_m=gap_m):
+            s = s1
+        position = lane.position(s, 0.0)
+        road = self.road
+        road.vehicles = [v for v in road.vehicles
+                         if v is self.ego or np.linalg.norm(v.position - position) > 15.0]
+        road.vehicles.append(IDMVehicle(road, position, heading=lane.heading_at(s), speed=speed,
+                                        target_speed=speed, enable_lane_change=False))
 
     def close(self) -> None:
         if self.env is not None:
