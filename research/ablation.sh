@@ -6,7 +6,7 @@
 #       the shipped command of that mode (checkpoints/README.md) plus the extra flags,
 #       2000 steps into runs/ablations/NAME; run it again after a kill and it resumes
 #   research/ablation.sh train grid-wm|grid-bc NAME [--seed N] [--set KEY=VALUE ...]
-#       the scene-grid recipe: the joint run (small-bev with the range-scan term, 1500 steps on
+#       the scene-grid recipe: the joint run (small-bev, with its range-scan term, 1500 steps on
 #       DATA, the extra flags) into runs/ablations/NAME-joint, then the policy stage on the pushed
 #       drives of PUSH_DATA (brake weight 4) into runs/ablations/NAME; evaluate
 #       runs/ablations/NAME/step_001500
@@ -72,7 +72,7 @@ case $cmd in
         resume=""; compgen -G "$joint/step_*" > /dev/null && resume=--resume
         # shellcheck disable=SC2086
         $W train --data "$DATA" --out "$joint" --preset small-bev --mode "$m" --steps 1500 --seed 0 \
-          --checkpoint-every 100 --set grid.scan_head=true "$@" $resume
+          --checkpoint-every 100 "$@" $resume
       fi
       resume=""; compgen -G "$out/step_*" > /dev/null && resume=--resume
       # shellcheck disable=SC2086
