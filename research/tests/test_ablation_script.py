@@ -10,7 +10,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "research" / "ablation.sh"
-CONDITIONS = ["clean", "push", "heldout", "heldout-push", "intersection"]
+CONDITIONS = ["clean", "push", "heldout", "heldout-push", "intersection", "traffic"]
 
 
 def ablation(*args: str, env_extra: dict | None = None) -> subprocess.CompletedProcess:
@@ -38,6 +38,7 @@ def test_compare_pairs_the_committed_rows_per_condition():
     assert diff.startswith("+3.7 [+0.3, +7.8]") and "of 24" in diff
     assert recovery.startswith("+16.7")
     assert rows["clean"][3] == "–"  # no pushes, no recovery
+    assert rows["traffic"][0] == "not evaluated"  # the pair predates the held-out traffic
 
 
 def test_compare_reads_the_shipped_study_rows_and_pools_seeds():
@@ -57,7 +58,7 @@ def test_compare_names_the_missing_results_file_and_the_fix():
 
 
 @pytest.mark.parametrize("args, message", [
-    (["train", "dqn", "x"], "mode must be wm or bc"),
+    (["train", "dqn", "x"], "mode must be wm, bc, grid-wm or grid-bc"),
     (["eval", "no/such/checkpoint", "x"], "no/such/checkpoint is not a checkpoint"),
 ])
 def test_bad_arguments_get_a_clear_error(args, message):
