@@ -15,7 +15,7 @@ The numbers quoted in the descriptions come from ``benchmarks/bench_expert.py``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -87,14 +87,14 @@ class ScenarioSpec:
         return cfg
 
 
+def _motorway(lanes: int, cars: int, density: float) -> dict:
+    return {"lanes_count": lanes, "vehicles_count": cars, "vehicles_density": density,
+            "initial_lane_id": None, "ego_spacing": 2}
+
+
 def _highway(rng: np.random.Generator) -> dict:
-    return {
-        "lanes_count": int(rng.integers(3, 6)),  # 3..5
-        "vehicles_count": int(rng.integers(20, 41)),
-        "vehicles_density": float(rng.uniform(0.8, 1.5)),
-        "initial_lane_id": None,
-        "ego_spacing": 2,
-    }
+    # 3-5 lanes, 20-40 cars (the draws in this order: the same configs for the same seeds)
+    return _motorway(int(rng.integers(3, 6)), int(rng.integers(20, 41)), float(rng.uniform(0.8, 1.5)))
 
 
 def _merge(rng: np.random.Generator) -> dict:
@@ -138,14 +138,8 @@ def _racetrack(rng: np.random.Generator) -> dict:
 
 
 def _highway_dense(rng: np.random.Generator) -> dict:
-    # about twice the training highway's traffic per lane: 50-60 cars at density 2-2.5 on 3-4 lanes
-    return {
-        "lanes_count": int(rng.integers(3, 5)),
-        "vehicles_count": int(rng.integers(50, 61)),
-        "vehicles_density": float(rng.uniform(2.0, 2.5)),
-        "initial_lane_id": None,
-        "ego_spacing": 2,
-    }
+    # about twice the training highway's traffic: 50-60 cars at density 2-2.5 on 3-4 lanes
+    return _motorway(int(rng.integers(3, 5)), int(rng.integers(50, 61)), float(rng.uniform(2.0, 2.5)))
 
 
 def _racetrack_slow(rng: np.random.Generator) -> dict:
@@ -254,36 +248,26 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         make_config_fn=_intersection,
         destination="o1",  # per-seed choice overrides this
     ),
-    "highway-dense": ScenarioSpec(
-        name="highway-dense",
-        env_id="highway-v0",
-        description=(
-            "Held-out traffic: the highway with about twice the training traffic (3-4 lanes, 50-60 cars "
-            "at density 2-2.5). No training drive is this dense. "
-            "Expert benchmark: 1/20 crashes, 0/20 off-road, 16.5 m/s."
-        ),
-        route="The lane the ego is in, continued straight ahead (no destination).",
-        in_training=False,
-        target_speed=25.0,
-        yield_rule=False,
-        make_config_fn=_highway_dense,
-    ),
-    "racetrack-slow": ScenarioSpec(
-        name="racetrack-slow",
-        env_id="racetrack-v0",
-        description=(
-            "Held-out traffic: the two-lane racetrack with a slow car (3-5 m/s, never changing lane) "
-            "placed 25-40 m ahead in the ego's lane, besides 1-3 other cars; the training circuits' "
-            "cars drive 6-9 m/s. Expert benchmark: 0/20 crashes, 1/20 off-road, 9.7 m/s (it overtakes)."
-        ),
-        route="The lane the ego is in, continued around the circuit (no destination).",
-        in_training=False,
-        target_speed=10.0,
-        yield_rule=False,
-        make_config_fn=_racetrack_slow,
-    ),
 }
 """Every scenario by name."""
+
+# held-out traffic: the training roads with traffic no training drive has
+SCENARIOS["highway-dense"] = replace(
+    SCENARIOS["highway"], name="highway-dense", in_training=False, make_config_fn=_highway_dense,
+    description=(
+        "Held-out traffic: the highway with about twice the training traffic (3-4 lanes, 50-60 cars "
+        "at density 2-2.5). No training drive is this dense. "
+        "Expert benchmark: 1/20 crashes, 0/20 off-road, 16.5 m/s."
+    ),
+)
+SCENARIOS["racetrack-slow"] = replace(
+    SCENARIOS["racetrack"], name="racetrack-slow", in_training=False, make_config_fn=_racetrack_slow,
+    description=(
+        "Held-out traffic: the two-lane racetrack with a slow car (3-5 m/s, never changing lane) "
+        "placed 25-40 m ahead in the ego's lane, besides 1-3 other cars; the training circuits' "
+        "cars drive 6-9 m/s. Expert benchmark: 0/20 crashes, 1/20 off-road, 9.7 m/s (it overtakes)."
+    ),
+)
 
 HELD_OUT_TRAFFIC = ("highway-dense", "racetrack-slow")
 """Scenarios whose traffic no training drive saw: the closed-loop rows beside the training
