@@ -135,9 +135,7 @@ class DrivingWorld:
     def _place_slow_leader(self, gap_m: float, speed: float) -> None:
         """A car ``gap_m`` ahead of the ego along its route, at ``speed`` m/s in its lane for good
         (IDM, no lane changes); traffic within 15 m of that spot is removed so nothing overlaps."""
-        lane, s = None, 0.0
-        for lane, s0, s1 in self.route_lanes(ahead_m=gap_m):
-            s = s1
+        lane, _, s = self.route_lanes(ahead_m=gap_m)[-1]  # where the route's first gap_m end
         position = lane.position(s, 0.0)
         road = self.road
         road.vehicles = [v for v in road.vehicles
