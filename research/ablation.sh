@@ -12,10 +12,12 @@
 #       runs/ablations/NAME/step_001500
 #   research/ablation.sh eval CHECKPOINT NAME
 #       the study's six conditions (clean, push, heldout, heldout-push, intersection, traffic) into
-#       research/results/ablations/NAME-<condition>.json; finished conditions are kept
+#       research/results/ablations/NAME-<condition>.json; finished conditions are kept;
+#       CONDITIONS="clean push traffic" drives only those
 #   research/ablation.sh compare BASE NAME
 #       paired driving score and recovery, NAME against BASE, per condition; BASE or NAME
-#       "wm"/"bc" are the shipped study rows, "a+b" pools training seeds (each drive averaged);
+#       "wm"/"bc" are the vector study's rows, "grid-wm"/"grid-bc" the shipped grid pair's
+#       (benchmarks/results/study-grid), "a+b" pools training seeds (each drive averaged);
 #       a condition either row lacks is listed as not evaluated
 #
 # Example, the RGB x30 pair of the factor table (docs/results.md):
@@ -31,7 +33,8 @@ W=${WMGEN:-.venv/bin/wmgen}
 DATA=${DATA:-data/small256}
 PUSH_DATA=${PUSH_DATA:-data/small128-push}   # the grid recipe's stage: drives the expert recovers from pushes
 RESULTS=research/results/ablations
-CONDITIONS="clean push heldout heldout-push intersection traffic"
+ALL_CONDITIONS="clean push heldout heldout-push intersection traffic"
+CONDITIONS=${CONDITIONS:-$ALL_CONDITIONS}
 PUSH="30@100:3,-30@200:3"   # the study's pushes: 30° left at 10 s, right at 20 s, 3 frames each
 COMMON="--seeds 3 --episodes 2 --steps 300 --workers ${WORKERS:-2} --quiet"
 
@@ -43,6 +46,7 @@ row() {
   for part in ${name//+/ }; do
     case $part in
       wm|bc) f=benchmarks/results/study/$part-$c.json ;;
+      grid-wm|grid-bc) f=benchmarks/results/study-grid/${part#grid-}-$c.json ;;
       *) f=$RESULTS/$part-$c.json ;;
     esac
     [ -f "$f" ] || { echo "ablation.sh: no results file $f (run: research/ablation.sh eval CHECKPOINT $part)" >&2; return 1; }
@@ -50,6 +54,13 @@ row() {
   done
   echo "$out"
 }
+
+for c in $CONDITIONS; do
+  case " $ALL_CONDITIONS " in
+    *" $c "*) ;;
+    *) echo "ablation.sh: CONDITIONS holds '$c'; the conditions are: $ALL_CONDITIONS" >&2; exit 2 ;;
+  esac
+done
 
 cmd=${1:-}; shift || true
 case $cmd in

@@ -24,15 +24,17 @@ from pathlib import Path
 from wmgen.eval.table import load_results
 
 ROOT = Path(__file__).resolve().parent.parent
-CONDITIONS = ("clean", "push", "heldout", "heldout-push", "intersection")
+CONDITIONS = ("clean", "push", "heldout", "heldout-push", "intersection", "traffic")
 METRICS = (("driving_score", "driving score"), ("recovery_rate", "recovered %"))
 
 
 def row_file(name: str, condition: str) -> Path:
     """The results file of row NAME under CONDITION, where research/ablation.sh writes it
-    ("expert", "wm", "bc": the shipped study's rows)."""
+    ("expert", "wm", "bc": the vector study's rows; "grid-wm", "grid-bc": the shipped grid pair's)."""
     if name in ("expert", "wm", "bc"):
         return ROOT / "benchmarks/results/study" / f"{name}-{condition}.json"
+    if name in ("grid-wm", "grid-bc"):
+        return ROOT / "benchmarks/results/study-grid" / f"{name.removeprefix('grid-')}-{condition}.json"
     return ROOT / "research/results/ablations" / f"{name}-{condition}.json"
 
 
