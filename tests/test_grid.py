@@ -505,3 +505,89 @@ def test_a_scan_head_without_a_range_scan_is_refused_by_name():
         _model(**{"grid.scan_head": True, "range_beams": 0})
     with pytest.raises(ValueError, match="loss.scan_weight"):
         _model(**{"loss.scan_weight": -1.0})
+
+
+def test_the_lead_readout_finds_the_nearest_return_in_each_lane():
+    """``lead_readout``: per corridor (left lane, own lane, right lane) the distance of the nearest
+    return ahead, its range rate and how sure, from hand-made scan planes."""
+    from wmgen.model.grid import GridConfig, GridGeometry
+    from wmgen.model.grid_rssm import RATE_UNIT, lead_readout
+
+    cfg = GridConfig(cell_m=2.0, ahead_m=40.0, behind_m=8.0, side_m=8.0)
+    geo = GridGeometry(cfg)
+    planes = torch.zeros(3, 3, cfg.rows, cfg.cols)
+
+    def put(n, x, y, p=1.0, rate=0.0):  # a return in the cell holding ego point (x, y)
+        r, c = int((cfg.ahead_m - x) // cfg.cell_m), int((cfg.side_m - y) // cfg.cell_m)
+        assert geo.centres[r, c].tolist() == pytest.approx([x, y], abs=1.0)
+        planes[n, 0, r, c], planes[n, 2, r, c] = p, rate
+
+    put(0, 21.0, 1.0, rate=-5.0)  # own lane: 21 m ahead, closing at 5 m/s
+    put(0, 33.0, -1.0, rate=2.0)  # farther in the same lane: hidden behind the first
+    put(0, 9.0, 5.0)  # the left lane
+    put(0, -5.0, -1.0)  # behind the ego: not ahead
+    put(1, 15.0, -3.0, p=0.5)  # drive 1: a half-sure return in the right lane; drive 2: nothing
+    f = lead_readout(planes, cfg).view(3, 3, 3)  # drive, corridor (left, own, right), feature
+    assert f[0, 1].tolist() == pytest.approx([21.0 / 40.0, -5.0 / RATE_UNIT, 1.0], abs=1e-5)
+    assert f[0, 0].tolist() == pytest.approx([9.0 / 40.0, 0.0, 1.0], abs=1e-5)
+    assert f[0, 2].tolist() == pytest.approx([1.0, 0.0, 0.0], abs=1e-5)  # nothing: the grid's edge
+    assert f[1, 2].tolist() == pytest.approx([(0.5 * 15.0 + 0.5 * 40.0) / 40.0, 0.0, 0.5], abs=1e-5)
+    assert f[2].flatten().tolist() == pytest.approx([1.0, 0.0, 0.0] * 3, abs=1e-5)
+
+
+def test_a_lead_reading_policy_acts_trains_its_readout_and_survives_save_load(tmp_path):
+    """``grid.policy_lead``: the policy reads the scan head's nearest return per lane. The action
+    depends on it, the policy's loss reaches the scan head through it (posterior and imagined states
+    alike), and the config survives save → load; without the scan head it is refused."""
+    from wmgen.training.checkpoint import load_model, save_checkpoint
+
+    with pytest.raises(ValueError, match="grid.policy_lead.*scan_head"):
+        _model(**{"grid.policy_lead": True})
+    model = _model(**{"grid.scan_head": True, "grid.policy_lead": True})
+    batch = _batch(model)
+    total, terms = model.loss(batch)
+    terms["action"].backward()
+    assert model.scan_head.net[0].weight.grad.abs().sum() > 0
+    assert model.policy.mlp[0].weight.shape[1] == _model(**{"grid.scan_head": True}).policy.mlp[0].weight.shape[1] + 9
+    with torch.no_grad():
+        r = model.observe(model.encode(batch), batch["applied_action"], sample=False)
+        s, h = r.states[:, -1], r.histories[:, -1]
+        a = model.policy_action(s, h, r.speeds[:, -1], r.routes[:, -1])
+        model.scan_head.net[-1].bias[0] += 20.0  # every cell returns: a car right ahead in every lane
+        assert not torch.allclose(model.policy_action(s, h, r.speeds[:, -1], r.routes[:, -1]), a)
+        model.scan_head.net[-1].bias[0] -= 20.0
+        assert model.imagine(r.final, 2).actions.shape == (2, 2, 2)
+    opt = torch.optim.Adam(model.parameters())
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    save_checkpoint(tmp_path / "run", model, opt, sched, 1, {}, {}, sensors=SENSOR_PRESETS["tiny"].to_dict())
+    loaded, _ = load_model(tmp_path / "run")
+    assert loaded.cfg.grid.policy_lead
+    with torch.no_grad():
+        assert torch.allclose(loaded.policy_action(s, h, r.speeds[:, -1], r.routes[:, -1]), a, atol=1e-6)
+
+
+def test_the_policy_stage_can_give_a_trained_model_a_lead_reading_policy(grid_checkpoint, tiny_dataset, tmp_path):
+    """The stage trains only the policy, so the policy's architecture may change there: every other
+    weight is the joint run's, the new config is saved, and what is not the policy stays refused."""
+    from safetensors.torch import load_file
+    from wmgen.errors import WmgenError
+    from wmgen.model.pretrained import load_world_model
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    def stage(out, **kw):
+        return TrainConfig(data=str(tiny_dataset), out=str(tmp_path / out), stage="policy", init=str(grid_checkpoint),
+                           steps=2, batch_size=1, window=4, progress=False, **kw)
+
+    train(stage("lead", model_overrides={"grid.policy_lead": True, "loss.brake_weight": 4.0}))
+    model, _ = load_world_model(tmp_path / "lead")
+    assert model.cfg.grid.policy_lead and model.cfg.loss.brake_weight == 4.0
+    before = load_file(str(grid_checkpoint / "step_000002" / "model.safetensors"))
+    after = load_file(str(tmp_path / "lead" / "step_000002" / "model.safetensors"))
+    assert {k for k in after if not k.startswith("policy.")} == {k for k in before if not k.startswith("policy.")}
+    assert all(torch.equal(before[k], after[k]) for k in after if not k.startswith("policy."))
+    with pytest.raises(WmgenError, match="drop --keep-policy"):
+        train(stage("kept", model_overrides={"grid.policy_lead": True}, fresh_policy=False))
+    with pytest.raises(WmgenError, match="grid.cell_m.*keeps"):
+        train(stage("cells", model_overrides={"grid.cell_m": 4.0}))
+    assert not (tmp_path / "kept").exists() and not (tmp_path / "cells").exists()

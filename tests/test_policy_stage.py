@@ -115,7 +115,7 @@ def test_the_policy_stage_refuses_what_it_cannot_do(trained, tiny_dataset, tmp_p
         TrainConfig(data=str(tiny_dataset), out=str(tmp_path / "x"), init=str(trained))
     with pytest.raises(WmgenError, match="--mode wm"):
         train(_stage(tiny_dataset, tmp_path / "a", trained, mode="bc"))
-    with pytest.raises(WmgenError, match="only loss"):
+    with pytest.raises(WmgenError, match="keeps .* world model; only fields starting with loss."):
         train(_stage(tiny_dataset, tmp_path / "b", trained, model_overrides={"switch_prob": 0.5}))
     with pytest.raises(WmgenError, match="recover_weight"):
         train(_stage(tiny_dataset, tmp_path / "c", trained, model_overrides={"loss.recover_weight": 1.0}))

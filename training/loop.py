@@ -160,6 +160,21 @@ class PolicyStep(TrainingStep):
         return Checkpoint(lambda folder: self.model.save_pretrained(folder, self.sensors, self.provenance))
 
 
+POLICY_STAGE_KEYS = ("loss.", "policy.", "grid.policy_")
+
+
+def _rebuilt_policy(model, cfg):
+    """``model``'s weights in a model of ``cfg``, which differs from its config in the policy only;
+    the new policy keeps torch's initialisation."""
+    from wmgen.model.world_model import WorldModel
+
+    new = WorldModel(cfg)
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("policy.")}
+    missing, unexpected = new.load_state_dict(state, strict=False)
+    assert not unexpected and all(k.startswith("policy.") for k in missing), (missing, unexpected)
+    return new.eval()
+
+
 def _policy_stage_model(cfg: TrainConfig, dataset):
     """The model of ``cfg.init``, checked against the run's mode, overrides and data."""
     from wmgen.model.presets import apply_overrides
@@ -169,15 +184,23 @@ def _policy_stage_model(cfg: TrainConfig, dataset):
     model, meta = load_world_model(cfg.init)
     if model.cfg.mode != cfg.mode:
         raise WmgenError(f"{meta['path']}: a {model.cfg.mode} model; train its policy with --mode {model.cfg.mode}")
-    foreign = [k for k in cfg.model_overrides if not k.startswith("loss.")]
+    # only the policy learns: the loss and the policy's own architecture may change, nothing else
+    foreign = [k for k in cfg.model_overrides if not k.startswith(POLICY_STAGE_KEYS)]
     if foreign:
-        raise WmgenError(f"--set {', '.join(foreign)}: the policy stage keeps {cfg.init}'s architecture; "
-                         "only loss.* fields may be set")
+        raise WmgenError(f"--set {', '.join(foreign)}: the policy stage keeps {cfg.init}'s world model; "
+                         f"only fields starting with {', '.join(POLICY_STAGE_KEYS)} may be set")
     if cfg.model_overrides:
         try:
-            model.cfg = apply_overrides(model.cfg, check_override_types(model.cfg, cfg.model_overrides))
+            new_cfg = apply_overrides(model.cfg, check_override_types(model.cfg, cfg.model_overrides))
         except (TypeError, ValueError) as e:
             raise WmgenError(f"--set {cfg.model_overrides}: {e}") from None
+        if any(not k.startswith("loss.") for k in cfg.model_overrides):
+            if not cfg.fresh_policy:
+                raise WmgenError(f"--set {', '.join(k for k in cfg.model_overrides if not k.startswith('loss.'))} "
+                                 "changes the policy's architecture: it cannot continue the policy of "
+                                 f"{cfg.init}; drop --keep-policy")
+            model = _rebuilt_policy(model, new_cfg)
+        model.cfg = new_cfg
     if model.cfg.loss.recover_weight > 0:
         raise WmgenError("the policy stage has no imagined-push term: give --set loss.recover_weight=0")
     sensors = dict(dataset.sensor_config)

@@ -63,6 +63,11 @@ class GridConfig:
     # state for nothing beyond the BEV's reach and for no velocities; this asks for the cars out to
     # the grid's edge and for how fast each closes. Needs the range scan (``range_beams`` > 0)
     scan_head: bool = False
+    # the policy also reads the nearest return ahead in its own lane's corridor and in the two beside
+    # it (distance, range rate, how sure), from the scan head's planes of s_t (``lead_readout``): what
+    # the expert's car-following and lane changes follow, in a form the policy need not find itself
+    # among the flattened cells. Needs ``scan_head``; posterior and imagined states alike
+    policy_lead: bool = False
 
     def __post_init__(self) -> None:
         if self.cell_m <= 0:
@@ -74,6 +79,8 @@ class GridConfig:
         if self.rows < 4 or self.cols < 4:
             raise ValueError(f"the grid must be at least 4 x 4 cells, got {self.rows} x {self.cols}: "
                              "raise grid.ahead_m/behind_m/side_m or lower grid.cell_m")
+        if self.policy_lead and not self.scan_head:
+            raise ValueError("grid.policy_lead reads the scan head's planes: set grid.scan_head=true as well")
         if not self.heights:
             raise ValueError("grid.heights: at least one sampling height is required")
         object.__setattr__(self, "heights", tuple(float(h) for h in self.heights))

@@ -261,6 +261,41 @@ class ScanHead(nn.Module):
         return torch.cat([torch.sigmoid(y[:, :2]), y[:, 2:] * RATE_UNIT], 1)
 
 
+LANE_M = 4.0  # the corridors' width and spacing: highway-env's lane width
+LEAD_FEATURES = 9  # (distance, range rate, probability) × (left lane, own lane, right lane)
+
+
+def lead_readout(planes: torch.Tensor, cfg: GridConfig) -> torch.Tensor:
+    """The nearest return ahead in three corridors along the ego's heading, from scan planes
+    (N, 3, Gh, Gw) = p(return), p(free), range rate [m/s] (``ScanHead.decode``) → (N, 9).
+
+    The corridors are a lane wide, centred on the ego and a lane to each side. A row of a corridor
+    holds a return with q = 1 − ∏(1 − p)^w over its cells, w the cell's share of the corridor's
+    width; the first return, nearest row first, has
+    f_r = q_r ∏_{r' nearer} (1 − q_r'). Per corridor: E[distance] / ahead_m (ahead_m where nothing
+    returns), the first return's range rate / ``RATE_UNIT`` (0 where nothing returns), Σ f_r.
+    Differentiable, so a policy reading it trains the scan head's reading of the state as well."""
+    centres = GridGeometry(cfg).centres.to(planes)  # (Gh, Gw, 2)
+    ahead = centres[:, 0, 0] > 0  # rows in front of the ego's centre
+    x = centres[ahead, 0, 0].flip(0)  # (A,) nearest first
+    p = planes[:, 0][:, ahead].flip(1).clamp(0.0, 1.0)  # (N, A, Gw)
+    rate = planes[:, 2][:, ahead].flip(1)
+    out = []
+    for side in (LANE_M, 0.0, -LANE_M):  # y is positive to the left
+        y = centres[0, :, 1]  # (Gw,) each column's share of the corridor [side ± LANE_M / 2]
+        m = ((torch.minimum(y + cfg.cell_m / 2, y.new_tensor(side + LANE_M / 2))
+              - torch.maximum(y - cfg.cell_m / 2, y.new_tensor(side - LANE_M / 2))) / cfg.cell_m).clamp(0.0, 1.0)
+        miss = torch.exp((torch.log1p(-p.clamp(max=1 - 1e-6)) * m).sum(-1))  # (N, A): ∏ (1 − p)
+        q = 1.0 - miss
+        before = torch.cumprod(torch.cat([torch.ones_like(miss[:, :1]), miss[:, :-1]], 1), 1)
+        first = q * before  # (N, A)
+        found = first.sum(1)
+        row_rate = (p * rate * m).sum(-1) / (p * m).sum(-1).clamp_min(1e-6)
+        dist = (first * x).sum(1) + (1.0 - found) * cfg.ahead_m
+        out += [dist / cfg.ahead_m, (first * row_rate).sum(1) / RATE_UNIT, found]
+    return torch.stack(out, dim=1)
+
+
 class ConvGRU(nn.Module):
     """DreamerV3's GRU cell with convolutions: one 3×3 conv over [x, h] to 3C, GroupNorm,
     update-gate bias −1, the reset gate scales the candidate."""
@@ -355,11 +390,12 @@ class GridPolicy(nn.Module):
         )
         cells = ((cfg.rows + 3) // 4) * ((cfg.cols + 3) // 4)
         self.route = RouteEmbedding(bev_size) if cfg.policy_route else None
-        extra = self.route.dim if self.route is not None else 0
+        extra = (self.route.dim if self.route is not None else 0) + (LEAD_FEATURES if cfg.policy_lead else 0)
         self.mlp = relu_mlp([pc * cells + 1 + extra] + [hidden_dim] * (layers - 1) + [2])
 
     def forward(self, s: torch.Tensor, h: torch.Tensor, speed: torch.Tensor,
-                route: torch.Tensor | None = None) -> torch.Tensor:
+                route: torch.Tensor | None = None, lead: torch.Tensor | None = None) -> torch.Tensor:
+        """``lead`` (B, 9): ``lead_readout`` of s_t's scan planes, with ``grid.policy_lead``."""
         c = self.cfg
         x = torch.cat([unflat(s, c.state_channels, c), unflat(h, c.history_channels, c)], 1)
         parts = [self.convs(x).flatten(1), speed / SPEED_SCALE]
@@ -368,6 +404,11 @@ class GridPolicy(nn.Module):
                 raise ValueError("this grid policy reads the route raster (grid.policy_route): pass the route "
                                  "(B, 1, Hb, Wb); LatentState.route carries it (observe's final state, imagine)")
             parts.append(self.route(route))
+        if c.policy_lead:
+            if lead is None:
+                raise ValueError("this grid policy reads the lead readout (grid.policy_lead): pass "
+                                 "lead_readout(scan planes of s) (B, 9); WorldModel.policy_action does")
+            parts.append(lead)
         return torch.tanh(self.mlp(torch.cat(parts, -1)))
 
 
@@ -391,5 +432,6 @@ __all__ = [
     "bev_points",
     "flat",
     "grid_layout",
+    "lead_readout",
     "unflat",
 ]

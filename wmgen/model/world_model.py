@@ -180,7 +180,7 @@ OPTIONAL_FIELDS = frozenset({
     "loss.kl_applied", "loss.recover_weight", "loss.recover_horizon", "loss.recover_push",
     "loss.recover_push_frames", "latent", "grid", "bev_resolution", "bev_ego_row", "cameras",
     "range_beams", "range_max_m", "grid.policy_route", "grid.posterior_ego", "loss.brake_weight",
-    "grid.scan_head", "loss.scan_weight",
+    "grid.scan_head", "loss.scan_weight", "grid.policy_lead",
 })
 """Fields added after the first checkpoints were written: when a config.json lacks one, its
 default reproduces what that older wmgen did. Any other missing field is an error."""
@@ -456,10 +456,16 @@ class WorldModel(nn.Module):
 
     def policy_action(self, s: torch.Tensor, h_cond: torch.Tensor, speed: torch.Tensor | None = None,
                       route: torch.Tensor | None = None) -> torch.Tensor:
-        """a_t = π(s_t, H_{t-1}) (the grid's policy also reads the speed (B, 1), and with
-        ``grid.policy_route`` the route raster (B, 1, Hb, Wb))."""
+        """a_t = π(s_t, H_{t-1}) (the grid's policy also reads the speed (B, 1), with
+        ``grid.policy_route`` the route raster (B, 1, Hb, Wb), and with ``grid.policy_lead`` the
+        nearest return ahead per lane that the scan head reads from s_t)."""
         if self.grid:
-            return self.policy(s, h_cond, _need_speed(speed), route)
+            lead = None
+            if self.cfg.grid.policy_lead:
+                from wmgen.model.grid_rssm import lead_readout
+
+                lead = lead_readout(self.scan_head.decode(s), self.cfg.grid)
+            return self.policy(s, h_cond, _need_speed(speed), route, lead)
         return self.policy(s, h_cond)
 
     def route_step(self, route: torch.Tensor | None, action: torch.Tensor, speed: torch.Tensor | None
@@ -585,7 +591,7 @@ class WorldModel(nn.Module):
                 if p_switch > 0 and t > 0:
                     use_prior = torch.rand(b, 1, generator=generator, device=s.device) < p_switch
                     s = torch.where(use_prior, prior.rsample(generator), s)
-            a = self.policy(s, h_obs, o.speed, o.route)
+            a = self.policy_action(s, h_obs, o.speed, o.route)
             states.append(s)
             hists.append(h_obs)
             acts.append(a)
@@ -682,7 +688,7 @@ class WorldModel(nn.Module):
         s, h = r.states.flatten(0, 1), r.histories.flatten(0, 1)
         if self.grid:
             route = None if r.routes is None else r.routes.flatten(0, 1)
-            a = self.policy(s, h, r.speeds.flatten(0, 1), route)
+            a = self.policy_action(s, h, r.speeds.flatten(0, 1), route)
         else:
             a = self.policy(s, h)
         a = a.unflatten(0, (b, t_len))
@@ -769,7 +775,7 @@ class WorldModel(nn.Module):
             o = self.encode(batch)[:, 0]
             h_obs = self.rssm.warp(state.history, planar_motion(ego_motion))
             s = self.rssm.posterior(o, h_obs, state.action).mean
-            a = self.policy(s, h_obs, speed, o.route)
+            a = self.policy_action(s, h_obs, speed, o.route)
             return a, LatentState(self.rssm.history(h_obs, s), s, a, speed, tokens, o.route)
         obs = self.encoder(
             rgb[:, None], route[:, None], speed[:, None], ego_motion[:, None], intrinsics, extrinsics,
