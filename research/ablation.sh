@@ -8,7 +8,7 @@
 #   research/ablation.sh train grid-wm|grid-bc NAME [--seed N] [--set KEY=VALUE ...]
 #       the scene-grid recipe: the joint run (small-bev, with its range-scan term, 1500 steps on
 #       DATA, the extra flags) into runs/ablations/NAME-joint, then the policy stage on the pushed
-#       drives of PUSH_DATA (brake weight 4) into runs/ablations/NAME; evaluate
+#       drives of PUSH_DATA (brake weight 4, the lead readout) into runs/ablations/NAME; evaluate
 #       runs/ablations/NAME/step_001500
 #   research/ablation.sh eval CHECKPOINT NAME
 #       the study's six conditions (clean, push, heldout, heldout-push, intersection, traffic) into
@@ -88,7 +88,7 @@ case $cmd in
       resume=""; compgen -G "$out/step_*" > /dev/null && resume=--resume
       # shellcheck disable=SC2086
       $W train --data "$PUSH_DATA" --out "$out" --stage policy --init "$joint/step_001500" --mode "$m" \
-        --seed "$seed" --set loss.brake_weight=4 $resume
+        --seed "$seed" --set loss.brake_weight=4 --set grid.policy_lead=true $resume
       exit 0
     fi
     out=runs/ablations/$name

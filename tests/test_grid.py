@@ -381,8 +381,10 @@ def test_the_small_bev_preset_is_the_shipped_grid_models_config(name, mode):
     shipped = WorldModelConfig.from_dict(saved["model"])
     preset = model_preset("small-bev", SensorConfig.from_dict(saved["sensors"]))
     assert preset.grid.scan_head and preset.grid.policy_route and not preset.grid.posterior_ego
-    # checkpoints/README.md: the joint run in `--mode MODE`, then the stage with `--set loss.brake_weight=4`
-    assert replace(preset, mode=mode, loss=replace(preset.loss, brake_weight=4.0)) == shipped
+    # checkpoints/README.md: the joint run in `--mode MODE`, then the stage with `--set loss.brake_weight=4
+    # --set grid.policy_lead=true`
+    assert replace(preset, mode=mode, loss=replace(preset.loss, brake_weight=4.0),
+                   grid=replace(preset.grid, policy_lead=True)) == shipped
 
 
 def test_the_route_raster_moves_with_the_ego():

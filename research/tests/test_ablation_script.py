@@ -55,15 +55,15 @@ def test_compare_reads_the_shipped_grid_pair_rows():
     assert proc.returncode == 0, proc.stderr
     rows = table_rows(proc.stdout)
     # the grid pair was driven clean, pushed and on the held-out traffic only
-    assert rows["clean"][0].startswith("74.0") and rows["clean"][1].startswith("74.8")
-    assert rows["traffic"][2].startswith("+8.2") and "of 12" in rows["traffic"][2]
+    assert rows["clean"][0].startswith("78.8") and rows["clean"][1].startswith("80.8")
+    assert rows["traffic"][2].startswith("+6.4") and "of 12" in rows["traffic"][2]
     assert rows["heldout"][0] == "not evaluated"
     seed = subprocess.run([sys.executable, str(ROOT / "research" / "seed_level.py"), "grid-bc", "grid-wm",
                            "--conditions", "traffic"], capture_output=True, text=True, cwd=ROOT, timeout=60,
                           check=False)
     assert seed.returncode == 0, seed.stderr
     cells = [c.strip() for c in seed.stdout.splitlines()[2].split("|")[1:-1]]
-    assert cells[0] == "traffic" and cells[2].startswith("21.4") and cells[3].startswith("29.5")
+    assert cells[0] == "traffic" and cells[2].startswith("29.9") and cells[3].startswith("36.3")
 
 
 def test_eval_conditions_can_be_narrowed_and_are_checked():
