@@ -10,7 +10,8 @@ eval's drive). Per scenario:
 * on the frames where the expert brakes (acceleration < ``--brake`` in action units), the
   policy's mean acceleration: a policy that reads the car ahead brakes there too;
 * on the frames with a car closing ahead (gap < ``--near`` m, time to collision < 4 s), the
-  same two accelerations;
+  same two accelerations; and on the frames below 2 m/s (does it start again where the expert
+  would, and steer as it would);
 * where the drives end, and how (as ``wmgen eval`` reports them).
 
     python research/expert_agreement.py checkpoints/small-bev-wm checkpoints/small-bev-bc \\
@@ -33,6 +34,7 @@ from wmgen.eval.runner import EvalConfig, plan_drives, run_drive
 from wmgen.fileio import atomic_write_json
 
 CLOSING_TTC_S = 4.0
+SLOW_MPS = 2.0  # below this the ego is (nearly) stopped: does the policy start again where the expert would?
 
 
 class ExpertLabelledAgent:
@@ -74,6 +76,7 @@ def agreement(frames: list[dict], brake: float, near: float) -> dict:
     gap, ttc = np.array([f["gap"] for f in fr]), np.array([f["ttc"] for f in fr])
     brakes = exp[:, 1] < brake
     closing = (gap < near) & (ttc < CLOSING_TTC_S)
+    slow = np.array([f["speed"] for f in fr]) < SLOW_MPS
 
     def corr(a: np.ndarray, b: np.ndarray) -> float | None:
         return float(np.corrcoef(a, b)[0, 1]) if len(a) > 2 and a.std() > 1e-6 and b.std() > 1e-6 else None
@@ -92,6 +95,10 @@ def agreement(frames: list[dict], brake: float, near: float) -> dict:
         "policy_acc_when_closing": mean(pol[closing, 1]),
         "expert_acc_when_closing": mean(exp[closing, 1]),
         "steering_mae_when_closing": mean(np.abs(pol[closing, 0] - exp[closing, 0])),
+        "slow_frames": int(slow.sum()),
+        "policy_acc_when_slow": mean(pol[slow, 1]),
+        "expert_acc_when_slow": mean(exp[slow, 1]),
+        "steering_mae_when_slow": mean(np.abs(pol[slow, 0] - exp[slow, 0])),
     }
 
 
@@ -131,8 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     for ck, m in out["models"].items():
         print(f"\n{ck}")
         print("| scenario | frames | acc corr | steer MAE | expert brakes: frames, policy acc / expert acc "
-              "| closing car: frames, policy acc / expert acc, steer MAE |")
-        print("|---|---|---|---|---|---|")
+              "| closing car: frames, policy acc / expert acc, steer MAE | below 2 m/s: frames, policy acc / expert acc, "
+              "steer MAE |")
+        print("|---|---|---|---|---|---|---|")
         for s, a in m["per_scenario"].items():
             if not a["frames"]:
                 continue
@@ -141,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{a['expert_brakes_frames']}, {f(a['policy_acc_when_expert_brakes'])} / "
                   f"{f(a['expert_acc_when_expert_brakes'])} | {a['closing_frames']}, "
                   f"{f(a['policy_acc_when_closing'])} / {f(a['expert_acc_when_closing'])}, "
-                  f"{f(a['steering_mae_when_closing'])} |")
+                  f"{f(a['steering_mae_when_closing'])} | {a['slow_frames']}, {f(a['policy_acc_when_slow'])} / "
+                  f"{f(a['expert_acc_when_slow'])}, {f(a['steering_mae_when_slow'])} |")
     return 0
 
 

@@ -60,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         acc.append(b["action"][0, :, 1])
     true, dec, acc = (torch.cat(x).numpy().astype(np.float64) for x in (true, dec, acc))
     brakes = acc < args.brake
-    corr = lambda a, b: float(np.corrcoef(a, b)[0, 1])  # noqa: E731
+    def corr(a: np.ndarray, b: np.ndarray) -> float | None:  # None where one side is constant
+        return float(np.corrcoef(a, b)[0, 1]) if a.std() > 1e-9 and b.std() > 1e-9 else None
+
     out = {
         "checkpoint": meta["path"], "args": vars(args), "frames": len(acc), "expert_brakes_frames": int(brakes.sum()),
         "features": {n: {"corr_decoded_true": corr(true[:, j], dec[:, j]), "corr_true_acc": corr(true[:, j], acc),
@@ -76,13 +78,15 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out, out)
     print("| feature | corr(decoded, simulator) | corr(simulator, expert acc) | corr(decoded, expert acc) |")
     print("|---|---|---|---|")
+    fmt = lambda x: "–" if x is None else f"{x:+.2f}"  # noqa: E731
     for n, f in out["features"].items():
-        print(f"| {n} | {f['corr_decoded_true']:.2f} | {f['corr_true_acc']:+.2f} | {f['corr_decoded_acc']:+.2f} |")
+        print(f"| {n} | {fmt(f['corr_decoded_true'])} | {fmt(f['corr_true_acc'])} | {fmt(f['corr_decoded_acc'])} |")
     print(f"\n{out['frames']} frames, the expert brakes on {out['expert_brakes_frames']}: own-lane distance "
           f"{out['own_distance_m_when_braking']:.1f} m there, {out['own_distance_m_otherwise']:.1f} m elsewhere")
     if pol:
-        print("policy: acceleration corr {acceleration_corr:.2f}, {acc_when_expert_brakes:+.2f} where the expert "
-              "brakes ({expert_acc_when_braking:+.2f})".format(**out["policy"]))
+        q = out["policy"]
+        print(f"policy: acceleration corr {fmt(q['acceleration_corr'])}, {q['acc_when_expert_brakes']:+.2f} where "
+              f"the expert brakes ({q['expert_acc_when_braking']:+.2f})")
     return 0
 
 

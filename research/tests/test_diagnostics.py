@@ -275,3 +275,47 @@ def test_far_cue_reads_the_forward_return_and_probes_each_feature_set(tiny_datas
     assert 0 < counts["test_frames_leader_beyond_bev"] < counts["test_frames_leader_in_grid"] < 200
     assert base > rows["lifted scan"]["far_distance_mae_m"]
     assert rows["lifted scan"]["closing_rate_r2"] > 0.9 and rows["s"]["closing_rate_r2"] < 0.1
+
+
+def test_expert_agreement_leaves_the_drive_as_eval_drives_it(tiny_checkpoint, tmp_path):
+    """The expert asked along the drive changes nothing: the same frames and end as ``wmgen eval``;
+    its numbers on hand-made frames are the ones the docstring names."""
+    from wmgen.cli import main
+
+    mod = _load("expert_agreement")
+    out = tmp_path / "agree.json"
+    args = ["--scenarios", "highway", "--seeds", "1", "--episodes", "1", "--steps", "8"]
+    assert mod.main([str(tiny_checkpoint), *args, "--out", str(out)]) == 0
+    assert main(["eval", "--checkpoint", str(tiny_checkpoint), *args, "--workers", "0", "--quiet",
+                 "--out", str(tmp_path / "eval.json")]) == 0
+    agree = json.loads(out.read_text())["models"][str(tiny_checkpoint)]
+    drive = json.loads((tmp_path / "eval.json").read_text())["drives"][0]
+    assert [(d["seed"], d["frames"], d["end"]) for d in agree["drives"]] == [(drive["seed"], drive["frames"], drive["end"])]
+    assert agree["per_scenario"]["highway"]["frames"] == drive["frames"]
+
+    frames = [{"policy": [0.0, 0.5], "expert": [0.1, -0.5], "speed": 20.0, "gap": 10.0, "ttc": 2.0},
+              {"policy": [0.0, -0.2], "expert": [0.0, 0.3], "speed": 1.0, "gap": math.inf, "ttc": math.inf},
+              {"policy": [0.0, 0.1], "expert": [0.0, -0.9], "speed": 20.0, "gap": 30.0, "ttc": 9.0, "pushed": True}]
+    a = mod.agreement(frames, brake=-0.1, near=40.0)
+    assert a["frames"] == 2 and a["expert_brakes_frames"] == 1 and a["policy_acc_when_expert_brakes"] == 0.5
+    assert a["closing_frames"] == 1 and a["slow_frames"] == 1 and a["expert_acc_when_slow"] == 0.3
+    assert a["steering_mae"] == pytest.approx(0.05)
+
+
+def test_lead_readout_compares_the_decoded_and_the_recorded_scan(tiny_dataset, tmp_path):
+    from wmgen.training.config import TrainConfig
+    from wmgen.training.loop import train
+
+    run = tmp_path / "grid"
+    train(TrainConfig(data=str(tiny_dataset), out=str(run), preset="tiny-bev", steps=2, batch_size=1, window=4,
+                      progress=False, model_overrides={"grid.scan_head": True, "grid.policy_lead": True}))
+    mod = _load("lead_readout")
+    out = tmp_path / "lead.json"
+    assert mod.main([str(run), "--data", str(tiny_dataset), "--windows", "2", "--window", "10", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["frames"] == 20 and list(result["features"]) == mod.FEATURES
+    assert "policy" in result  # the policy reads the lead: its open-loop acceleration is scored too
+    plain = tmp_path / "plain"
+    train(TrainConfig(data=str(tiny_dataset), out=str(plain), preset="tiny-bev", steps=1, batch_size=1, window=4,
+                      progress=False))
+    assert mod.main([str(plain), "--data", str(tiny_dataset), "--out", str(tmp_path / "x.json")]) == 2
