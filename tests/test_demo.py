@@ -57,4 +57,11 @@ def test_demo_env_switch_and_missing_checkpoints(tmp_path, monkeypatch, capsys):
     with pytest.raises(FileNotFoundError, match="--checkpoints DIR"):
         shipped_checkpoints(str(tmp_path))
     assert main(["demo", "--no-serve", "--checkpoints", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "small-bev-wm/, small-bev-bc/" in capsys.readouterr().err  # the default: the scene-grid pair
+    assert main(["demo", "--no-serve", "--pair", "small", "--checkpoints", str(tmp_path), "--out",
+                 str(tmp_path / "o")]) == 2
     assert "small-wm/, small-bc/" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="demo.pair"):
+        DemoConfig(pair="paper")
+    shipped = shipped_checkpoints()  # this checkout ships both pairs
+    assert (shipped / "small-bev-wm").is_dir() and shipped_checkpoints(pair="small") == shipped

@@ -667,7 +667,7 @@ def _add_report(sub) -> None:
 
 
 def _add_demo(sub) -> None:
-    from wmgen.demo import DemoConfig
+    from wmgen.demo import PAIRS, DemoConfig
     from wmgen.studio.decode import JOINT
 
     d = _defaults(DemoConfig)
@@ -678,8 +678,11 @@ def _add_demo(sub) -> None:
                    help="CI scale (~1 min): trains its own tiny checkpoints first (also env WMGEN_DEMO_TINY=1)")
     p.add_argument("--no-serve", action="store_true", help="stop after the report (do not start the viewer)")
     p.add_argument("--port", type=int, default=d["port"], help=f"viewer port on 127.0.0.1 (default {d['port']})")
+    p.add_argument("--pair", default=d["pair"], choices=list(PAIRS),
+                   help="the shipped pair to run: small-bev (the scene-grid state) or small (the paper's vector "
+                        f"state) (default {d['pair']})")
     p.add_argument("--checkpoints", default=d["checkpoints"],
-                   help="folder with small-wm/ and small-bc/ (default: the shipped)")
+                   help="folder with PAIR-wm/ and PAIR-bc/ (default: the shipped)")
     p.add_argument("--workers", type=int, default=d["workers"], help=f"evaluation worker processes (default {d['workers']})")
     p.add_argument("--decoder", default=d["decoder"], metavar="NAME",
                    help=f"decoder of the videos, report and viewer: {JOINT} or a registered name (default: the first "

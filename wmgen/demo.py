@@ -1,7 +1,7 @@
 """``wmgen demo``: the main job on a fresh install, in stages, each with a header and a bar.
 
-Default (the shipped small checkpoints ``checkpoints/small-wm`` and ``checkpoints/small-bc``,
-about 3-4 minutes on 2 CPU cores):
+Default (the shipped scene-grid pair ``checkpoints/small-bev-wm`` and ``checkpoints/small-bev-bc``;
+``pair="small"``: the vector pair ``small-wm``, ``small-bc``):
 
 1. closed loop — the expert, BC and the world model drive highway and roundabout routes
    (15 s each, 30° steering push at frame 50) with ``run_eval`` in 2 worker processes;
@@ -12,7 +12,7 @@ about 3-4 minutes on 2 CPU cores):
 4. viewer — ``wmgen view``'s server on 127.0.0.1 (skipped with ``serve=False``).
 
 Tiny (``tiny=True``, or env ``WMGEN_DEMO_TINY=1``; about a minute, for CI): the shipped
-checkpoints are small-preset models, so the tiny run first collects its own tiny dataset
+checkpoints are small-scale models, so the tiny run first collects its own tiny dataset
 (32×32 sensors, 3 short expert drives), trains a tiny world model and a tiny BC model on it
 for a few steps (they drive badly: this checks the pipeline, not the method), then runs the
 same stages at a tiny scale.
@@ -20,8 +20,8 @@ same stages at a tiny scale.
 Everything is written under ``out`` (default ``out/demo``); the end prints where.
 
 Decoder: the counterfactual videos, the report and the viewer render with the first decoder
-shipped for the world model (``checkpoints/small-wm-stylegan`` for the shipped one), else the
-joint one, unless ``decoder`` / ``decoder_checkpoint`` say otherwise (``decoder="joint"``: the
+shipped for the world model (``checkpoints/small-wm-stylegan`` for the vector one), else the
+joint one (the grid pair's), unless ``decoder`` / ``decoder_checkpoint`` say otherwise (``decoder="joint"``: the
 joint one); which one is printed and recorded in ``demo.json`` (``decoder``).
 """
 
@@ -36,6 +36,7 @@ from pathlib import Path
 from wmgen.errors import WmgenError
 
 TINY_ENV = "WMGEN_DEMO_TINY"
+PAIRS = ("small-bev", "small")  # the shipped pairs: PAIR-wm/ and PAIR-bc/ under checkpoints/
 DEMO_FILE = "demo.json"
 """What a demo's folder holds: {complete, written}; --overwrite reruns only into such a folder."""
 
@@ -47,11 +48,16 @@ class DemoConfig:
     serve: bool = True
     port: int = 8080
     progress: bool = True
-    checkpoints: str | None = None  # folder holding small-wm/ and small-bc/ (default: the shipped ones)
+    checkpoints: str | None = None  # folder holding PAIR-wm/ and PAIR-bc/ (default: the shipped ones)
+    pair: str = "small-bev"  # which shipped pair: small-bev (the scene grid) or small (the paper's vector state)
     workers: int = 2
     decoder: str | None = None  # None: the first decoder shipped for the world model, else the joint one
     decoder_checkpoint: str | None = None  # a decoder folder of one's own (`wmgen train-decoder`)
     overwrite: bool = False  # rerun into an earlier demo's ``out`` (its tiny checkpoints are reused)
+
+    def __post_init__(self) -> None:
+        if self.pair not in PAIRS:
+            raise ValueError(f"demo.pair must be one of {', '.join(PAIRS)}, got {self.pair!r}")
 
     @property
     def is_tiny(self) -> bool:
@@ -77,15 +83,15 @@ TINY = _Scale(scenarios=("highway",), eval_steps=30, push="30@10:3", report_step
               real_steps=20, decode_frames=16)
 
 
-def shipped_checkpoints(explicit: str | None = None) -> Path:
-    """The folder with small-wm/ and small-bc/: ``explicit``, the repository's checkpoints/,
+def shipped_checkpoints(explicit: str | None = None, pair: str = "small-bev") -> Path:
+    """The folder with PAIR-wm/ and PAIR-bc/: ``explicit``, the repository's checkpoints/,
     or ./checkpoints."""
     here = Path(__file__).resolve().parent.parent / "checkpoints"
     for cand in ([Path(explicit)] if explicit else [here, Path.cwd() / "checkpoints"]):
-        if (cand / "small-wm" / "config.json").is_file() and (cand / "small-bc" / "config.json").is_file():
+        if (cand / f"{pair}-wm" / "config.json").is_file() and (cand / f"{pair}-bc" / "config.json").is_file():
             return cand
     raise FileNotFoundError(
-        f"the shipped checkpoints (small-wm/, small-bc/) were not found in {explicit or here}; run the demo "
+        f"the shipped checkpoints ({pair}-wm/, {pair}-bc/) were not found in {explicit or here}; run the demo "
         "from a wmgen checkout, pass --checkpoints DIR, or use --tiny (it trains its own)"
     )
 
@@ -143,7 +149,7 @@ def run_demo(cfg: DemoConfig) -> dict:
     tiny = cfg.is_tiny
     scale = TINY if tiny else FULL
     if not tiny:
-        shipped_checkpoints(cfg.checkpoints)  # fail before anything is written
+        shipped_checkpoints(cfg.checkpoints, cfg.pair)  # fail before anything is written
     out.mkdir(parents=True, exist_ok=True)
     # written first, so that a demo cut short is still known as a demo's folder (--overwrite)
     atomic_write_json(out / DEMO_FILE, {"complete": False})
@@ -157,8 +163,8 @@ def run_demo(cfg: DemoConfig) -> dict:
         data, wm, bc = _train_tiny(out, cfg.progress)
         written.update(data=data, wm_checkpoint=wm, bc_checkpoint=bc)
     else:
-        ck = shipped_checkpoints(cfg.checkpoints)
-        wm, bc = str(ck / "small-wm"), str(ck / "small-bc")
+        ck = shipped_checkpoints(cfg.checkpoints, cfg.pair)
+        wm, bc = str(ck / f"{cfg.pair}-wm"), str(ck / f"{cfg.pair}-bc")
 
     n += 1
     _stage(n, total, f"closed loop: expert, BC, world model on {', '.join(scale.scenarios)} with a 30° push "
