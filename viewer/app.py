@@ -151,7 +151,7 @@ class ViewerSession:
             raise WmgenError(
                 "this checkpoint is a behaviour-cloning run (mode bc): it has no prior, so there "
                 "is nothing to imagine; give a world-model checkpoint (mode wm), e.g. "
-                "checkpoints/small-wm"
+                "checkpoints/small-bev-wm"
             )
         if not decoders:
             raise ValueError("ViewerSession needs at least one decoder")

@@ -98,7 +98,7 @@ METER_COLOURS = ((0.34, "green"), (0.67, "yellow"), (1.01, "red"))  # gauge frac
 
 @dataclass(frozen=True)
 class ViewConfig:
-    checkpoint: str = "checkpoints/small-wm"
+    checkpoint: str = "checkpoints/small-bev-wm"
     # the decoder shown first: "joint", or a decoder name (the menu's first of it); None = the
     # menu's first (a given or shipped decoder when there is one, else the joint one)
     decoder: str | None = None
@@ -164,7 +164,7 @@ class ViewerServer:
             raise WmgenError(
                 f"{cfg.checkpoint}: a behaviour-cloning checkpoint (mode bc) has no prior, so it "
                 "cannot "
-                "imagine; give a world-model run (mode wm), e.g. --checkpoint checkpoints/small-wm"
+                "imagine; give a world-model run (mode wm), e.g. --checkpoint checkpoints/small-bev-wm"
             )
         self.menu = decoder_menu(
             self.model, cfg.checkpoint, cfg.decoder_checkpoints, cfg.shipped_decoders

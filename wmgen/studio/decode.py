@@ -63,7 +63,7 @@ from wmgen.studio.quality import mean_metrics, reconstruction_metrics
 
 VIDEO_EXTS = (".mp4", ".webm")
 SUMMARY = "summary.json"
-DEFAULT_CHECKPOINT = "checkpoints/small-wm"
+DEFAULT_CHECKPOINT = "checkpoints/small-bev-wm"  # the shipped scene-grid world model
 JOINT = "joint"
 """``decoder="joint"`` (``--decoder joint``): the decoder trained jointly with the world model; the
 viewer labels it so too."""
