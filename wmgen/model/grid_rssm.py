@@ -19,6 +19,7 @@ stem beside the ViT's patch tokens, which alone are too coarse for a car a few p
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -265,6 +266,12 @@ LANE_M = 4.0  # the corridors' width and spacing: highway-env's lane width
 LEAD_FEATURES = 9  # (distance, range rate, probability) × (left lane, own lane, right lane)
 
 
+@functools.lru_cache(maxsize=8)
+def _cell_centres(cfg: GridConfig) -> torch.Tensor:
+    """The grid's cell centres, built once per layout: the readout runs at every policy step."""
+    return GridGeometry(cfg).centres
+
+
 def lead_readout(planes: torch.Tensor, cfg: GridConfig) -> torch.Tensor:
     """The nearest return ahead in three corridors along the ego's heading, from scan planes
     (N, 3, Gh, Gw) = p(return), p(free), range rate [m/s] (``ScanHead.decode``) → (N, 9).
@@ -275,7 +282,7 @@ def lead_readout(planes: torch.Tensor, cfg: GridConfig) -> torch.Tensor:
     f_r = q_r ∏_{r' nearer} (1 − q_r'). Per corridor: E[distance] / ahead_m (ahead_m where nothing
     returns), the first return's range rate / ``RATE_UNIT`` (0 where nothing returns), Σ f_r.
     Differentiable, so a policy reading it trains the scan head's reading of the state as well."""
-    centres = GridGeometry(cfg).centres.to(planes)  # (Gh, Gw, 2)
+    centres = _cell_centres(cfg).to(planes)  # (Gh, Gw, 2)
     ahead = centres[:, 0, 0] > 0  # rows in front of the ego's centre
     x = centres[ahead, 0, 0].flip(0)  # (A,) nearest first
     p = planes[:, 0][:, ahead].flip(1).clamp(0.0, 1.0)  # (N, A, Gw)
